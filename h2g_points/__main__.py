@@ -1,0 +1,5 @@
+import sys
+
+from h2g_points.cli import main
+
+sys.exit(main())

@@ -1,0 +1,81 @@
+"""CLI verbs of the scene stage: ``sfm`` (photos -> COLMAP scene) and ``synth`` (synthetic scenes)."""
+
+from __future__ import annotations
+
+import argparse
+
+from h2g_points.errors import InputError
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = text.lower().split("x")
+        w, h = int(w), int(h)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 320x240, got {text!r}") from None
+    if w <= 0 or h <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive size, got {text!r}")
+    return w, h
+
+
+def register(sub) -> None:
+    from h2g_points.cli import add_config_args
+
+    p = sub.add_parser("sfm", help="reconstruct a COLMAP scene from a folder of photos (pycolmap, CPU)")
+    p.add_argument("photos", metavar="PHOTOS_DIR", help="folder of photos (jpg/png)")
+    p.add_argument("scene", metavar="SCENE_DIR", help="output scene folder (images/ and sparse/0/)")
+    p.add_argument("--matcher", choices=["exhaustive", "sequential"], default="exhaustive")
+    p.add_argument("--max-side", type=int, default=1600, help="longest image side for feature extraction")
+    p.add_argument("--camera-model", default="SIMPLE_RADIAL", help="COLMAP camera model to estimate")
+    p.add_argument("--single-camera", action="store_true", help="all photos share one camera")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing reconstruction")
+    add_config_args(p)
+    p.set_defaults(func=_sfm)
+
+    p = sub.add_parser("synth", help="write a synthetic tabletop scene with a ground-truth hierarchy")
+    p.add_argument("scene", metavar="SCENE_DIR")
+    p.add_argument("--preset", default="tabletop", help="scene preset (see h2g_points.scene.synth.PRESETS)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--views", type=int, default=None, help="number of views (preset default if omitted)")
+    p.add_argument("--size", type=_size, default=None, metavar="WxH", help="image size, e.g. 320x240")
+    p.add_argument("--no-oracle", action="store_true", help="do not write damaged oracle proposals")
+    add_config_args(p)
+    p.set_defaults(func=_synth)
+
+
+def _sfm(args) -> int:
+    from h2g_points.cli import config_from_args
+
+    config_from_args(args)
+    from h2g_points.scene.sfm import reconstruct
+
+    if args.max_side <= 0:
+        raise InputError(f"--max-side: expected a positive number of pixels, got {args.max_side}")
+    reconstruct(
+        args.photos,
+        args.scene,
+        matcher=args.matcher,
+        max_side=args.max_side,
+        camera_model=args.camera_model,
+        single_camera=args.single_camera,
+        overwrite=args.overwrite,
+    )
+    return 0
+
+
+def _synth(args) -> int:
+    from h2g_points.cli import config_from_args
+
+    cfg = config_from_args(args)
+    from h2g_points.scene.synth import make_synthetic_scene
+
+    make_synthetic_scene(
+        args.scene,
+        preset=args.preset,
+        seed=args.seed,
+        views=args.views,
+        size=args.size,
+        oracle=not args.no_oracle,
+        oracle_seed=cfg.seed,
+    )
+    return 0

@@ -1,0 +1,1 @@
+"""h2g_points.supervision"""

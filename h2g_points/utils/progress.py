@@ -1,0 +1,22 @@
+"""Progress bars: tqdm on stderr, silenced with ``H2G_PROGRESS=0``."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+from tqdm.auto import tqdm
+
+
+def progress(iterable=None, *, total=None, desc=None, leave=True, **kwargs):
+    disable = os.environ.get("H2G_PROGRESS", "1") in ("0", "false", "no")
+    return tqdm(
+        iterable,
+        total=total,
+        desc=desc,
+        leave=leave,
+        file=sys.stderr,
+        dynamic_ncols=True,
+        disable=disable,
+        **kwargs,
+    )

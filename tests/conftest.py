@@ -1,0 +1,21 @@
+"""Shared fixtures. The real tumbler scene is read from ../shared when it is there."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("H2G_PROGRESS", "0")
+
+REPO = Path(__file__).resolve().parent.parent
+SHARED = REPO.parent / "shared"
+TUMBLER = SHARED / "data" / "tumbler"
+
+
+@pytest.fixture(scope="session")
+def tumbler_dir() -> Path:
+    if not (TUMBLER / "sparse" / "0").exists():
+        pytest.skip(f"the tumbler scene is not at {TUMBLER}")
+    return TUMBLER

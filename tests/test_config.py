@@ -1,0 +1,94 @@
+import dataclasses
+import subprocess
+import sys
+
+import pytest
+
+from h2g_points.config import CONFIG_DIR, Config, dump_config, load_config, to_dict
+from h2g_points.errors import InputError
+
+
+def test_defaults_are_the_papers_values():
+    cfg = load_config(CONFIG_DIR / "default.yaml")
+    g, loss = cfg.grouping, cfg.loss
+    assert g.feature_dim == 256 and g.rays_per_iter == 8192 and g.iterations == 20000
+    assert (g.lr, g.lr_final, g.warmup, g.weight_decay, g.grad_clip) == (1e-3, 1e-4, 1000, 1e-6, 1.0)
+    assert loss.hierarchy_weight == 0.5 and loss.compact_weight == 1.0 and loss.root_weight == 2.0
+    assert loss.lca_weight == 0.05 and loss.tau_lca == 0.5 and loss.tau_leaf == 0.22 and loss.tau_root == 0.20
+    assert cfg.supervision.containment == 0.8
+    assert g.curvature > 0 and loss.compact_margin > 0
+
+
+def test_default_yaml_matches_dataclasses():
+    # the file is the saved copy of the dataclass defaults, in both directions
+    assert to_dict(load_config(CONFIG_DIR / "default.yaml")) == to_dict(Config())
+    rc = subprocess.run([sys.executable, "tools/write_default_config.py", "--check"], cwd=CONFIG_DIR.parent)
+    assert rc.returncode == 0
+
+
+def test_every_preset_loads():
+    presets = sorted(CONFIG_DIR.glob("*.yaml"))
+    assert presets
+    for p in presets:
+        load_config(p)
+
+
+def test_unknown_key_is_an_error_naming_it(tmp_path):
+    f = tmp_path / "c.yaml"
+    f.write_text("grouping:\n  iteratons: 10\n")
+    with pytest.raises(InputError, match=r"grouping\.iteratons"):
+        load_config(f)
+    f.write_text("nonsense: 1\n")
+    with pytest.raises(InputError, match="'nonsense'"):
+        load_config(f)
+
+
+def test_wrong_type_is_an_error_naming_key_and_value(tmp_path):
+    f = tmp_path / "c.yaml"
+    f.write_text("grouping:\n  iterations: many\n")
+    with pytest.raises(InputError, match=r"grouping\.iterations.*integer.*many"):
+        load_config(f)
+    f.write_text("loss:\n  use_lca: 3\n")
+    with pytest.raises(InputError, match=r"loss\.use_lca"):
+        load_config(f)
+
+
+def test_validation_rejects_bad_values():
+    with pytest.raises(InputError, match="curvature"):
+        load_config(overrides=["grouping.curvature=-1"])
+    with pytest.raises(InputError, match="root_centroid"):
+        load_config(overrides=["loss.root_centroid=leaves"])
+
+
+def test_overrides_and_base(tmp_path):
+    base = tmp_path / "a.yaml"
+    base.write_text("grouping:\n  iterations: 50\n  lr: 1e-2\n")
+    child = tmp_path / "b.yaml"
+    child.write_text("base: a.yaml\ngrouping:\n  iterations: 60\n")
+    cfg = load_config(child, overrides=["loss.tau_leaf=0.3", "seed=7"])
+    assert cfg.grouping.iterations == 60 and cfg.grouping.lr == 1e-2
+    assert cfg.loss.tau_leaf == 0.3 and cfg.seed == 7
+    with pytest.raises(InputError, match="KEY=VALUE"):
+        load_config(overrides=["grouping.iterations"])
+
+
+def test_yaml_scientific_notation_strings_become_floats(tmp_path):
+    f = tmp_path / "c.yaml"
+    f.write_text("grouping:\n  lr: 1e-3\n")  # YAML 1.1 reads this as a string
+    assert load_config(f).grouping.lr == 1e-3
+
+
+def test_round_trip_through_dump(tmp_path):
+    cfg = load_config(overrides=["grouping.iterations=123"])
+    f = tmp_path / "r.yaml"
+    f.write_text(dump_config(cfg))
+    assert dataclasses.asdict(load_config(f)) == dataclasses.asdict(cfg)
+
+
+def test_bad_yaml_names_the_file(tmp_path):
+    f = tmp_path / "broken.yaml"
+    f.write_text("grouping: [1, 2\n")
+    with pytest.raises(InputError, match="broken.yaml"):
+        load_config(f)
+    with pytest.raises(InputError, match="no such file"):
+        load_config(tmp_path / "missing.yaml")
