@@ -54,6 +54,10 @@ class GroupingConfig:
     """Rays are sampled among labelled pixels whose rendered alpha is at least this."""
     head: str = "none"
     """Projection head G: 'none', 'linear' or 'mlp'."""
+    splat_dim: int = 0
+    """Dimension of the per-splat vectors u_i (0: feature_dim). Smaller needs a head to feature_dim."""
+    pool_per_view: int = 65536
+    """Supervised rays kept per view (their top-K rendered once); 0 keeps all."""
     init_std: float = 0.1
     variant: str = "hyperbolic"
     """'hyperbolic' (the method) or 'euclidean' (unit-sphere features with a contrastive loss)."""

@@ -1,0 +1,200 @@
+"""The grouping field on the splat cloud.
+
+Every splat ``i`` carries a Euclidean vector ``u_i`` (``[N, d]``). A ray's feature is the sum of
+its top-K splats' vectors weighted by their normalised, detached compositing weights (the paper's
+high-weight sample set), passed through an optional small head ``G`` to ``D`` dimensions and
+projected onto the Lorentz hyperboloid (``variant='hyperbolic'``), or l2-normalised onto the unit
+sphere (``variant='euclidean'``, the baseline the paper argues against):
+
+    h_r = sum_k w~_rk u_{id_rk};   s_r = project(G(h_r), c)   # [B, D+1]
+
+The per-splat feature (what the export clusters) is the same map applied to one splat:
+``s_i = project(G(u_i), c)``, given in the tangent space at the origin, ``z_i = log0(s_i)``.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from h2g_points.errors import InputError
+from h2g_points.geometry.lorentz import log0, project
+
+
+def normalise_weights(weights: torch.Tensor, ids: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    """Top-K weights ``[..., K]`` scaled to sum to one per ray (padding ids -1 get weight 0)."""
+    w = torch.where(ids >= 0, weights, torch.zeros_like(weights))
+    return w / w.sum(dim=-1, keepdim=True).clamp_min(eps)
+
+
+class GroupingField(nn.Module):
+    def __init__(
+        self,
+        num_splats: int,
+        feature_dim: int = 256,
+        splat_dim: int = 0,
+        head: str = "none",
+        curvature: float = 1.0,
+        variant: str = "hyperbolic",
+        init_std: float = 0.1,
+        generator: torch.Generator | None = None,
+    ):
+        super().__init__()
+        splat_dim = splat_dim or feature_dim
+        if head == "none" and splat_dim != feature_dim:
+            raise InputError(
+                f"config key 'grouping.splat_dim': without a head it must equal feature_dim ({feature_dim}), got {splat_dim}"
+            )
+        self.feature_dim = feature_dim
+        self.splat_dim = splat_dim
+        self.head_kind = head
+        self.curvature = float(curvature)
+        self.variant = variant
+        self.u = nn.Parameter(torch.randn(num_splats, splat_dim, generator=generator) * init_std)
+        if head == "none":
+            self.head = None
+        elif head == "linear":
+            self.head = nn.Linear(splat_dim, feature_dim)
+        elif head == "mlp":
+            self.head = nn.Sequential(
+                nn.Linear(splat_dim, feature_dim), nn.ReLU(), nn.Linear(feature_dim, feature_dim)
+            )
+        else:
+            raise InputError(f"config key 'grouping.head': expected 'none', 'linear' or 'mlp', got {head!r}")
+        if self.head is not None and generator is not None:
+            with torch.no_grad():
+                for p in self.head.parameters():
+                    if p.ndim == 2:
+                        bound = 1.0 / np.sqrt(p.shape[1])
+                        p.copy_(torch.rand(p.shape, generator=generator) * 2 * bound - bound)
+                    else:
+                        p.zero_()
+
+    @property
+    def num_splats(self) -> int:
+        return int(self.u.shape[0])
+
+    # -- ray features --------------------------------------------------------------------------
+    def aggregate(self, table: torch.Tensor, ids: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """``h = sum_k w~_k table[ids_k]`` for ids ``[B, K]`` into ``table [R, d]`` (pad -1 allowed)."""
+        w = normalise_weights(weights, ids).to(table.dtype)
+        return F.embedding_bag(ids.clamp_min(0), table, per_sample_weights=w.reshape(ids.shape), mode="sum")
+
+    def embed(self, h: torch.Tensor) -> torch.Tensor:
+        """Head and projection: ``[..., d] -> [..., D+1]`` (Lorentz) or ``[..., D]`` (unit sphere)."""
+        if self.head is not None:
+            h = self.head(h)
+        if self.variant == "euclidean":
+            return F.normalize(h, dim=-1)
+        return project(h, self.curvature)
+
+    def forward(self, ids: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        return self.embed(self.aggregate(self.u, ids, weights))
+
+    def to_tangent(self, s: torch.Tensor) -> torch.Tensor:
+        """Features in the space the export and evaluation cluster: ``log0`` (or the unit vector)."""
+        if self.variant == "euclidean":
+            return s
+        return log0(s, self.curvature)
+
+    @torch.no_grad()
+    def splat_tangent(self, chunk: int = 65536) -> torch.Tensor:
+        """``[N, D]`` per-splat features in the tangent space at the origin."""
+        out = []
+        for i in range(0, self.num_splats, chunk):
+            out.append(self.to_tangent(self.embed(self.u[i : i + chunk])))
+        return torch.cat(out) if out else torch.zeros(0, self.feature_dim)
+
+    @torch.no_grad()
+    def ray_tangent(self, ids: torch.Tensor, weights: torch.Tensor, chunk: int = 65536) -> torch.Tensor:
+        """Tangent features of rays ``[..., K] -> [..., D]`` (rays with no contributor get zeros)."""
+        shape = ids.shape[:-1]
+        ids2 = ids.reshape(-1, ids.shape[-1])
+        w2 = weights.reshape(-1, ids.shape[-1])
+        out = torch.zeros(ids2.shape[0], self.feature_dim)
+        for i in range(0, ids2.shape[0], chunk):
+            z = self.to_tangent(self(ids2[i : i + chunk], w2[i : i + chunk]))
+            out[i : i + chunk] = z
+        empty = (ids2 < 0).all(dim=1)
+        out[empty] = 0
+        return out.reshape(*shape, self.feature_dim)
+
+    @torch.no_grad()
+    def render_tangent(
+        self, view, splats, top_k: int = 8, width: int | None = None, height: int | None = None
+    ):
+        """Render a view's tangent feature map ``[H, W, D]`` and alpha ``[H, W]`` through the splats.
+
+        ``width``/``height`` default to the view's size (intrinsics scaled accordingly).
+        """
+        from h2g_points.train.views import render_topk
+
+        ids, weights, alpha = render_topk(splats, view, top_k=top_k, width=width, height=height)
+        return self.ray_tangent(ids, weights), alpha
+
+    # -- files ---------------------------------------------------------------------------------
+    def config_dict(self) -> dict:
+        return {
+            "num_splats": self.num_splats,
+            "feature_dim": self.feature_dim,
+            "splat_dim": self.splat_dim,
+            "head": self.head_kind,
+            "curvature": self.curvature,
+            "variant": self.variant,
+        }
+
+    def save_features(self, path: str | os.PathLike) -> Path:
+        """``features.npz``: ``tangent`` [N,D], ``u`` [N,d], ``curvature``, ``variant``, head weights."""
+        from h2g_points.utils.io import atomic_savez
+
+        arrays = {
+            "tangent": self.splat_tangent().numpy().astype(np.float32),
+            "u": self.u.detach().numpy().astype(np.float32),
+            "curvature": np.float64(self.curvature),
+            "variant": np.str_(self.variant),
+            "head": np.str_(self.head_kind),
+            "feature_dim": np.int64(self.feature_dim),
+        }
+        if self.head is not None:
+            for k, v in self.head.state_dict().items():
+                arrays[f"head.{k}"] = v.detach().numpy()
+        return atomic_savez(path, **arrays)
+
+    @staticmethod
+    def load_features(path: str | os.PathLike) -> GroupingField:
+        path = Path(path)
+        if not path.exists():
+            raise InputError(f"{path}: no grouping features; run 'h2g-points train' first")
+        try:
+            data = dict(np.load(path, allow_pickle=False))
+        except Exception as exc:
+            raise InputError(f"{path}: cannot read grouping features ({type(exc).__name__}: {exc})") from None
+        for key in ("u", "curvature", "variant", "head", "feature_dim"):
+            if key not in data:
+                raise InputError(f"{path}: not a grouping feature file, missing '{key}'")
+        u = torch.from_numpy(data["u"])
+        field = GroupingField(
+            u.shape[0],
+            feature_dim=int(data["feature_dim"]),
+            splat_dim=u.shape[1],
+            head=str(data["head"]),
+            curvature=float(data["curvature"]),
+            variant=str(data["variant"]),
+        )
+        with torch.no_grad():
+            field.u.copy_(u)
+            if field.head is not None:
+                state = {k[5:]: torch.from_numpy(v) for k, v in data.items() if k.startswith("head.")}
+                field.head.load_state_dict(state)
+        return field
+
+    @staticmethod
+    def load(work: str | os.PathLike) -> GroupingField:
+        from h2g_points.layout import WorkDir
+
+        return GroupingField.load_features(WorkDir(work).features_file)

@@ -1,0 +1,55 @@
+"""Per-view helpers shared by training, export and evaluation: scaled intrinsics and images, and
+the top-K contributors of every pixel rendered once through the splats."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+def scaled_size(view, scale: float) -> tuple[int, int]:
+    return max(1, int(round(view.width * scale))), max(1, int(round(view.height * scale)))
+
+
+def scaled_K(view, width: int, height: int) -> np.ndarray:
+    """Intrinsics for the view resized to ``width x height`` (continuous pixel coordinates with
+    centres at +0.5 scale linearly, so fx, cx scale by width ratio and fy, cy by height ratio)."""
+    sx, sy = width / view.width, height / view.height
+    K = np.array(view.K, dtype=np.float64).copy()
+    K[0, :] *= sx
+    K[1, :] *= sy
+    K[2, :] = (0.0, 0.0, 1.0)
+    return K
+
+
+def view_image(view, width: int, height: int) -> torch.Tensor:
+    """The view's photo as float32 ``[H, W, 3]`` in [0, 1] at the requested size."""
+    import cv2
+
+    img = view.image
+    if img.shape[1] != width or img.shape[0] != height:
+        interp = cv2.INTER_AREA if width < img.shape[1] else cv2.INTER_LINEAR
+        img = cv2.resize(img, (width, height), interpolation=interp)
+    return torch.from_numpy(np.ascontiguousarray(img)).float().div_(255.0)
+
+
+def camera_tensors(view, width: int, height: int, dtype=torch.float32):
+    return (
+        torch.as_tensor(np.asarray(view.cam_from_world, dtype=np.float64), dtype=dtype),
+        torch.as_tensor(scaled_K(view, width, height), dtype=dtype),
+    )
+
+
+@torch.no_grad()
+def render_topk(splats, view, top_k: int = 8, width: int | None = None, height: int | None = None):
+    """``ids [H,W,K]`` int64 (-1 padding), ``weights [H,W,K]`` and ``alpha [H,W]`` of one view."""
+    from h2g_points.render import rasterize
+
+    width = width or view.width
+    height = height or view.height
+    cam, K = camera_tensors(view, width, height, dtype=splats.means.dtype)
+    ones = torch.ones(len(splats), 1, dtype=splats.means.dtype)
+    out = rasterize(
+        splats.means, splats.quats, splats.scales, splats.opacities, ones, cam, K, width, height, top_k=top_k
+    )
+    return out.ids, out.weights, out.alpha
