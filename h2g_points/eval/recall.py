@@ -1,0 +1,336 @@
+"""Group recall (paper appendix B.2): candidates from recursive HDBSCAN on a rendered view.
+
+Candidates. The view's tangent features are split recursively with HDBSCAN over the paper's
+coarse-to-fine schedule of ``cluster_selection_epsilon`` (0.50 down to 0.002, ``EPS_SCHEDULE``).
+At each epsilon every current leaf with enough pixels is clustered (``min_samples`` =
+``min_cluster_size`` = 30); noise joins the nearest cluster; clusters under 30 pixels are dropped;
+every accepted cluster is a candidate and a leaf for the next, smaller epsilons; generation stops at
+10,000 candidates. A leaf that HDBSCAN leaves in one piece stays a leaf (it is not added twice).
+
+Two choices of this implementation, for speed on a CPU (the paper does not say how it runs HDBSCAN
+on ~10^5 pixels):
+
+- HDBSCAN runs on at most ``max_points`` pixels of a leaf, a random subset drawn once per leaf (seeded);
+  every pixel of the leaf that is not a clustered sample point (unsampled pixels and noise) is
+  assigned to the nearest cluster centroid in tangent space. ``min_samples`` / ``min_cluster_size``
+  apply to the sample, the 30-pixel minimum to the full pixel counts.
+- A leaf's single-linkage tree does not depend on epsilon, so it is built once per leaf and each
+  epsilon only re-selects clusters from it (``hdbscan``'s ``_tree_to_labels``); the labels equal a
+  fresh ``HDBSCAN(cluster_selection_epsilon=eps).fit`` on the same sample (tested).
+
+Scoring. For every ground-truth group the best IoU over the candidates; mIoU, R@0.50, R@0.75
+(fraction of groups with best IoU >= 0.50 / 0.75). Native uses all candidates; a budget K samples
+min(K, M) candidates at random, repeated for ``seeds`` seeds (seed ``base_seed + s``), and the metrics
+are averaged over seeds. One random permutation per seed is cut at every K, so each seed's curve is
+monotone in K. The AUC of a budget curve is the trapezoid area from an origin point (0, 0) to the
+largest budget B, divided by B (the paper's AUC_500 and AUC_2000; checked against its Table 8).
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from h2g_points.errors import InputError
+
+RECALL_THRESHOLDS = (0.5, 0.75)
+
+
+# ----------------------------------------------------------------------------------------------
+# candidates
+
+
+class _Leaf:
+    __slots__ = ("idx", "sample", "tree", "done")
+
+    def __init__(self, idx: np.ndarray, sample: np.ndarray):
+        self.idx = idx  # int64 [n] indices into the points
+        self.sample = sample  # int64 [s] positions into idx
+        self.tree = None  # cached single-linkage tree of the sample
+        self.done = False  # too small to split again
+
+
+def _hdbscan_labels(x: np.ndarray, leaf: _Leaf, eps: float, min_cluster_size: int, min_samples: int):
+    """HDBSCAN labels of the leaf's sample at ``eps`` (-1 noise), re-using the leaf's tree."""
+    import hdbscan
+
+    if leaf.tree is not None:
+        try:
+            from hdbscan.hdbscan_ import _tree_to_labels
+
+            return _tree_to_labels(
+                x,
+                leaf.tree,
+                min_cluster_size=min_cluster_size,
+                cluster_selection_epsilon=float(eps),
+            )[0]
+        except (ImportError, TypeError):  # pragma: no cover - another hdbscan version
+            leaf.tree = None
+    algorithm = "generic" if x.shape[0] <= 8000 else "best"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # hdbscan/sklearn version chatter
+        model = hdbscan.HDBSCAN(
+            min_cluster_size=min_cluster_size,
+            min_samples=min_samples,
+            cluster_selection_epsilon=float(eps),
+            algorithm=algorithm,
+            core_dist_n_jobs=1,
+        ).fit(x)
+    leaf.tree = getattr(model, "_single_linkage_tree", None)
+    return model.labels_
+
+
+def _nearest_centroid(x: np.ndarray, centroids: np.ndarray, chunk: int = 65536) -> np.ndarray:
+    out = np.empty(x.shape[0], dtype=np.int64)
+    c2 = np.sum(centroids * centroids, axis=1)
+    for s in range(0, x.shape[0], chunk):
+        xs = x[s : s + chunk]
+        d = c2[None, :] - 2.0 * (xs @ centroids.T)
+        out[s : s + chunk] = np.argmin(d, axis=1)
+    return out
+
+
+def recursive_hdbscan(
+    features: np.ndarray,
+    eps_schedule: Sequence[float],
+    *,
+    min_size: int = 30,
+    min_samples: int | None = None,
+    max_nodes: int = 10000,
+    max_points: int = 3000,
+    seed: int = 0,
+    progress_desc: str | None = None,
+) -> list[np.ndarray]:
+    """Candidate groups of points (pixels) from recursive HDBSCAN in feature space.
+
+    features: [N, D] (e.g. a rendered view's tangent map reshaped to [H*W, D]).
+    Returns the candidates as sorted int64 index arrays into the N points, in creation order
+    (coarse to fine). See the module docstring for the procedure.
+    """
+    x_all = np.ascontiguousarray(np.asarray(features, dtype=np.float64))
+    if x_all.ndim != 2:
+        raise InputError(f"features: expected [N, D], got shape {list(x_all.shape)}")
+    if not np.all(np.isfinite(x_all)):
+        raise InputError("features: expected finite values, found NaN or inf")
+    if min_size < 2:
+        raise InputError(f"config key 'eval.min_size': expected >= 2, got {min_size}")
+    min_samples = min_size if min_samples is None else int(min_samples)
+    rng = np.random.default_rng(seed)
+
+    def make_leaf(idx: np.ndarray) -> _Leaf:
+        n = idx.size
+        sample = np.sort(rng.choice(n, max_points, replace=False)) if n > max_points else np.arange(n)
+        return _Leaf(idx, sample)
+
+    leaves = [make_leaf(np.arange(x_all.shape[0], dtype=np.int64))]
+    candidates: list[np.ndarray] = []
+    from h2g_points.utils.progress import progress
+
+    bar = progress(list(eps_schedule), desc=progress_desc or "group candidates", leave=False)
+    for eps in bar:
+        next_leaves: list[_Leaf] = []
+        for leaf in leaves:
+            if len(candidates) >= max_nodes or leaf.done or leaf.idx.size < 2 * min_size:
+                leaf.done = True
+                next_leaves.append(leaf)
+                continue
+            xs = x_all[leaf.idx[leaf.sample]]
+            if xs.shape[0] <= min_samples:
+                leaf.done = True
+                next_leaves.append(leaf)
+                continue
+            labels = _hdbscan_labels(xs, leaf, eps, min_size, min_samples)
+            ids = np.unique(labels[labels >= 0])
+            if ids.size < 2:
+                next_leaves.append(leaf)
+                continue
+            centroids = np.stack([xs[labels == k].mean(axis=0) for k in ids])
+            # every pixel of the leaf gets the nearest centroid; clustered sample points keep their label
+            full = _nearest_centroid(x_all[leaf.idx], centroids)
+            lab_pos = np.searchsorted(ids, labels[labels >= 0])
+            full[leaf.sample[labels >= 0]] = lab_pos
+            counts = np.bincount(full, minlength=ids.size)
+            kept = np.flatnonzero(counts >= min_size)
+            if kept.size < 2:
+                next_leaves.append(leaf)
+                continue
+            for k in kept:
+                idx = leaf.idx[full == k]
+                candidates.append(idx)
+                next_leaves.append(make_leaf(idx))
+                if len(candidates) >= max_nodes:
+                    break
+        leaves = next_leaves
+        if len(candidates) >= max_nodes:
+            break
+    bar.close()
+    return candidates[:max_nodes]
+
+
+def view_candidates(tangent: np.ndarray, eps_schedule: Sequence[float], **kwargs) -> list[np.ndarray]:
+    """:func:`recursive_hdbscan` on a rendered view: tangent [H, W, D] -> flat pixel index arrays."""
+    t = np.asarray(tangent)
+    if t.ndim != 3:
+        raise InputError(f"tangent map: expected [H, W, D], got shape {list(t.shape)}")
+    return recursive_hdbscan(t.reshape(-1, t.shape[-1]), eps_schedule, **kwargs)
+
+
+# ----------------------------------------------------------------------------------------------
+# scoring
+
+
+def _as_index_sets(groups: Sequence[np.ndarray], n: int | None, what: str) -> tuple[list[np.ndarray], int]:
+    """Masks (bool, any shape) or flat index arrays -> flat index arrays, plus the pixel count."""
+    out = []
+    for i, g in enumerate(groups):
+        a = np.asarray(g)
+        if a.dtype == bool:
+            if n is None:
+                n = a.size
+            elif a.size != n:
+                raise InputError(f"{what}[{i}]: expected a mask of {n} pixels, got shape {list(a.shape)}")
+            out.append(np.flatnonzero(a.ravel()))
+        elif np.issubdtype(a.dtype, np.integer):
+            out.append(np.unique(a.ravel()).astype(np.int64))
+        else:
+            raise InputError(f"{what}[{i}]: expected a boolean mask or an integer index array, got {a.dtype}")
+    if n is None:
+        n = int(max((int(g.max()) + 1 for g in out if g.size), default=0))
+    for i, g in enumerate(out):
+        if g.size and (g[0] < 0 or g[-1] >= n):
+            raise InputError(f"{what}[{i}]: expected pixel indices in [0, {n}), got {g[0]}..{g[-1]}")
+    return out, n
+
+
+def iou_matrix(
+    candidates: Sequence[np.ndarray], gt_groups: Sequence[np.ndarray], n_pixels: int | None = None
+):
+    """IoU of every candidate with every ground-truth group: float64 [M, G].
+
+    Both are boolean masks of one view or flat pixel index arrays (``n_pixels`` then gives the size).
+    """
+    import scipy.sparse as sp
+
+    gts, n = _as_index_sets(gt_groups, n_pixels, "gt_groups")
+    cands, n = _as_index_sets(candidates, n, "candidates")
+    m, g = len(cands), len(gts)
+    if m == 0 or g == 0:
+        return np.zeros((m, g))
+
+    def csr(sets):
+        indptr = np.concatenate([[0], np.cumsum([s.size for s in sets])])
+        indices = np.concatenate(sets) if indptr[-1] else np.zeros(0, dtype=np.int64)
+        return sp.csr_matrix((np.ones(indices.size, dtype=np.float64), indices, indptr), shape=(len(sets), n))
+
+    inter = (csr(cands) @ csr(gts).T).toarray()
+    size_c = np.array([s.size for s in cands], dtype=np.float64)
+    size_g = np.array([s.size for s in gts], dtype=np.float64)
+    union = size_c[:, None] + size_g[None, :] - inter
+    return np.where(union > 0, inter / np.maximum(union, 1.0), 0.0)
+
+
+def _metrics(best: np.ndarray) -> dict:
+    """mIoU and recalls of best IoUs [..., G] (over the last axis)."""
+    out = {"miou": np.mean(best, axis=-1)}
+    for t in RECALL_THRESHOLDS:
+        out[f"r@{t:.2f}"] = np.mean(best >= t, axis=-1)
+    return out
+
+
+def budget_auc(budgets: Sequence[int], values: Sequence[float], max_budget: int) -> float:
+    """Normalised area under a budget curve: trapezoids from (0, 0) over the budgets <= max_budget,
+    divided by max_budget. ``max_budget`` must be one of the budgets."""
+    b = np.asarray(budgets, dtype=np.float64)
+    v = np.asarray(values, dtype=np.float64)
+    if max_budget not in set(int(x) for x in b):
+        raise InputError(f"AUC budget {max_budget}: expected one of the budgets {list(map(int, b))}")
+    order = np.argsort(b)
+    b, v = b[order], v[order]
+    keep = b <= max_budget
+    xs = np.concatenate([[0.0], b[keep]])
+    ys = np.concatenate([[0.0], v[keep]])
+    return float(np.sum((xs[1:] - xs[:-1]) * (ys[1:] + ys[:-1]) / 2.0) / max_budget)
+
+
+@dataclass
+class RecallResult:
+    """Best IoUs of the ground-truth groups of one or more views, native and per budget."""
+
+    budgets: list[int]
+    native_best: np.ndarray  # [G]
+    budget_best: np.ndarray  # [S, B, G] per seed and budget
+    candidates: list[int] = field(default_factory=list)  # number of candidates per view
+
+    def summary(self, auc_budgets: Sequence[int] = (500, 2000)) -> dict:
+        native = {k: float(v) for k, v in _metrics(self.native_best).items()} if self.native_best.size else {}
+        per_budget = {}
+        curves: dict[str, list[float]] = {}
+        if self.native_best.size:
+            m = _metrics(self.budget_best)  # each [S, B]
+            for name, arr in m.items():
+                curves[name] = [float(x) for x in arr.mean(axis=0)]
+            for j, k in enumerate(self.budgets):
+                per_budget[str(k)] = {name: curves[name][j] for name in curves}
+        auc = {}
+        for mb in auc_budgets:
+            if mb in self.budgets and curves:
+                auc[str(mb)] = {name: budget_auc(self.budgets, c, mb) for name, c in curves.items()}
+        return {
+            "groups": int(self.native_best.size),
+            "views": len(self.candidates),
+            "candidates_per_view": float(np.mean(self.candidates)) if self.candidates else 0.0,
+            "native": native,
+            "budgets": per_budget,
+            "auc": auc,
+        }
+
+
+def group_recall(
+    candidates: Sequence[np.ndarray],
+    gt_groups: Sequence[np.ndarray],
+    budgets: Sequence[int],
+    seeds: int = 100,
+    *,
+    base_seed: int = 0,
+    n_pixels: int | None = None,
+) -> RecallResult:
+    """Group recall of one view: best IoU per ground-truth group, native and for every budget.
+
+    candidates, gt_groups: boolean masks of the view, or flat pixel index arrays (with n_pixels).
+    budgets: the K values; seeds: random draws per budget (seed base_seed + s).
+    """
+    if seeds < 1:
+        raise InputError(f"config key 'eval.budget_seeds': expected >= 1, got {seeds}")
+    budgets = [int(k) for k in budgets]
+    if any(k < 1 for k in budgets):
+        raise InputError(f"config key 'eval.budgets': expected positive budgets, got {budgets}")
+    iou = iou_matrix(candidates, gt_groups, n_pixels)  # [M, G]
+    m, g = iou.shape
+    if m == 0:
+        return RecallResult(budgets, np.zeros(g), np.zeros((seeds, len(budgets), g)), [0])
+    native = iou.max(axis=0)
+    per = np.empty((seeds, len(budgets), g))
+    cut = np.array([min(k, m) - 1 for k in budgets])
+    for s in range(seeds):
+        perm = np.random.default_rng(base_seed + s).permutation(m)
+        running = np.maximum.accumulate(iou[perm], axis=0)  # [M, G]
+        per[s] = running[cut]
+    return RecallResult(budgets, native, per, [m])
+
+
+def pool_recall(results: Sequence[RecallResult]) -> RecallResult:
+    """Pool the ground-truth groups of several views (budgets apply per view)."""
+    if not results:
+        raise InputError("group recall: no views to pool")
+    budgets = results[0].budgets
+    if any(r.budgets != budgets for r in results):
+        raise InputError("group recall: every view must use the same budgets")
+    return RecallResult(
+        budgets,
+        np.concatenate([r.native_best for r in results]),
+        np.concatenate([r.budget_best for r in results], axis=2),
+        [c for r in results for c in r.candidates],
+    )
