@@ -5,38 +5,11 @@ seed: 0
 num_threads: 0
 scene: {max_side: 0, downscale: 1.0, holdout_every: 8, skip_missing: false, init_min_track_length: 2,
   init_max_error: 0.0, init_outlier_neighbors: 16, init_outlier_std: 3.0, init_opacity: 0.1, init_knn: 3,
-  densify_to: 20000, max_splats: 0}
-supervision:
-  proposals: builtin
-  proposals_path: ''
-  sam_checkpoint: ''
-  sam_points_per_side: 32
-  sam_points_per_batch: 64
-  sam_pred_iou_thresh: 0.88
-  sam_stability_score_thresh: 0.95
-  sam_stability_score_offset: 1.0
-  sam_box_nms_thresh: 0.7
-  sam_min_mask_region_area: 100
-  descriptors: builtin
-  descriptors_path: ''
-  dino_checkpoint: ''
-  dino_max_side: 448
-  model_device: cpu
-  builtin_work_side: 400
-  builtin_segment_scale: 60.0
-  builtin_levels: [64, 32, 16, 8]
-  builtin_strategies: [boundary, appearance]
-  builtin_min_area: 0.002
-  builtin_max_area: 0.95
-  containment: 0.8
-  closing_kernel: 5
-  min_leaf_area: 64
-  tree_mode: spectral
-  flatten_gap: 0.0
-  max_side: 0
-  views: all
-  preview: true
-  workers: 2
+  densify_to: 0, max_splats: 0}
+supervision: {proposals: builtin, proposals_path: '', sam_checkpoint: '', sam_points_per_side: 32, sam_points_per_batch: 64,
+  sam_pred_iou_thresh: 0.88, sam_stability_score_thresh: 0.95, sam_stability_score_offset: 1.0, sam_box_nms_thresh: 0.7,
+  sam_min_mask_region_area: 100, descriptors: builtin, descriptors_path: '', dino_checkpoint: '', dino_max_side: 448,
+  containment: 0.8, closing_kernel: 5, min_leaf_area: 64, flatten_gap: 0.0, max_side: 0, workers: 2}
 colour: {iterations: 3000, image_scale: 0.5, ssim_weight: 0.2, lr_means: 0.00016, lr_scales: 0.005, lr_quats: 0.001,
   lr_opacities: 0.05, lr_colors: 0.0025, densify: true, densify_from: 300, densify_until: 2000, densify_every: 100,
   densify_grad_threshold: 0.0002, prune_opacity: 0.005, max_splats: 300000, checkpoint_every: 1000, eval_every: 0}
@@ -45,24 +18,16 @@ grouping: {feature_dim: 256, curvature: 1.0, iterations: 20000, rays_per_iter: 8
   pool_per_view: 65536, init_std: 0.1, variant: hyperbolic, euclidean_temperature: 0.1, checkpoint_every: 2000}
 loss: {hierarchy_weight: 0.5, leaf_weight: 1.0, root_weight: 2.0, compact_weight: 1.0, lca_weight: 0.05,
   norm_weight: 0.01, tau_leaf: 0.22, tau_root: 0.2, tau_lca: 0.5, compact_margin: 0.1, max_norm: 4.0,
-  root_centroid: prototypes, lca_triplets: 1024, euclidean_margin: 0.25, use_leaf: true, use_root: true,
-  use_compact: true, use_lca: true}
+  root_centroid: prototypes, lca_triplets: 1024, use_leaf: true, use_root: true, use_compact: true, use_lca: true}
 export:
   levels: 3
   level_names: [coarse, medium, fine]
-  eps_coarse: [4.0, 3.0, 2.0, 1.5, 1.0, 0.75]
   eps_schedule: [0.5, 0.45, 0.4, 0.35, 0.3, 0.25, 0.2, 0.175, 0.15, 0.125, 0.1, 0.09, 0.08, 0.07, 0.06,
     0.05, 0.04, 0.035, 0.03, 0.025, 0.02, 0.015, 0.01, 0.0075, 0.005, 0.0035, 0.002]
   min_cluster_size: 30
   min_samples: 30
-  cluster_selection_method: eom
-  allow_single_cluster: true
   max_nodes: 10000
   max_cluster_points: 20000
-  pca_dim: 32
-  render_top_k: 8
-  render_min_alpha: 0.5
-  overlay_opacity: 0.5
 eval:
   thresholds: 1000
   max_threshold: 0.99
