@@ -6,10 +6,37 @@ num_threads: 0
 scene: {max_side: 0, downscale: 1.0, holdout_every: 8, skip_missing: false, init_min_track_length: 2,
   init_max_error: 0.0, init_outlier_neighbors: 16, init_outlier_std: 3.0, init_opacity: 0.1, init_knn: 3,
   densify_to: 0, max_splats: 0}
-supervision: {proposals: builtin, proposals_path: '', sam_checkpoint: '', sam_points_per_side: 32, sam_points_per_batch: 64,
-  sam_pred_iou_thresh: 0.88, sam_stability_score_thresh: 0.95, sam_stability_score_offset: 1.0, sam_box_nms_thresh: 0.7,
-  sam_min_mask_region_area: 100, descriptors: builtin, descriptors_path: '', dino_checkpoint: '', dino_max_side: 448,
-  containment: 0.8, closing_kernel: 5, min_leaf_area: 64, flatten_gap: 0.0, max_side: 0, workers: 2}
+supervision:
+  proposals: builtin
+  proposals_path: ''
+  sam_checkpoint: ''
+  sam_points_per_side: 32
+  sam_points_per_batch: 64
+  sam_pred_iou_thresh: 0.88
+  sam_stability_score_thresh: 0.95
+  sam_stability_score_offset: 1.0
+  sam_box_nms_thresh: 0.7
+  sam_min_mask_region_area: 100
+  descriptors: builtin
+  descriptors_path: ''
+  dino_checkpoint: ''
+  dino_max_side: 448
+  model_device: cpu
+  builtin_work_side: 400
+  builtin_segment_scale: 60.0
+  builtin_levels: [64, 32, 16, 8]
+  builtin_strategies: [boundary, appearance]
+  builtin_min_area: 0.002
+  builtin_max_area: 0.95
+  containment: 0.8
+  closing_kernel: 5
+  min_leaf_area: 64
+  tree_mode: spectral
+  flatten_gap: 0.0
+  max_side: 0
+  views: all
+  preview: true
+  workers: 2
 colour: {iterations: 3000, image_scale: 0.5, ssim_weight: 0.2, lr_means: 0.00016, lr_scales: 0.005, lr_quats: 0.001,
   lr_opacities: 0.05, lr_colors: 0.0025, densify: true, densify_from: 300, densify_until: 2000, densify_every: 100,
   densify_grad_threshold: 0.0002, prune_opacity: 0.005, max_splats: 300000, checkpoint_every: 1000, eval_every: 0}
