@@ -39,6 +39,14 @@ def register(sub) -> None:
     p.add_argument("--views", type=int, default=None, help="number of views (preset default if omitted)")
     p.add_argument("--size", type=_size, default=None, metavar="WxH", help="image size, e.g. 320x240")
     p.add_argument("--no-oracle", action="store_true", help="do not write damaged oracle proposals")
+    p.add_argument(
+        "--damage",
+        type=float,
+        default=1.0,
+        metavar="FACTOR",
+        help="scale the oracle proposals' damage probabilities (0: undamaged ground truth; default 1)",
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier synthetic scene in SCENE_DIR")
     add_config_args(p)
     p.set_defaults(func=_synth)
 
@@ -67,9 +75,9 @@ def _synth(args) -> int:
     from h2g_points.cli import config_from_args
 
     cfg = config_from_args(args)
-    from h2g_points.scene.synth import make_synthetic_scene
+    from h2g_points.scene.synth import OracleDamage, make_synthetic_scene
 
-    make_synthetic_scene(
+    s = make_synthetic_scene(
         args.scene,
         preset=args.preset,
         seed=args.seed,
@@ -77,5 +85,12 @@ def _synth(args) -> int:
         size=args.size,
         oracle=not args.no_oracle,
         oracle_seed=cfg.seed,
+        damage=OracleDamage().scaled(args.damage),
+        overwrite=args.overwrite,
+    )
+    print(
+        f"{s.scene_dir}: {s.preset}, {s.views} views {s.width}x{s.height}, {s.points} sparse points "
+        f"(mean track {s.mean_track_length:.1f}), nodes per level {s.nodes_per_level}, "
+        f"{s.proposals} oracle proposals, {s.seconds:.1f} s"
     )
     return 0
