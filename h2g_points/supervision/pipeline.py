@@ -403,13 +403,10 @@ def cached_hash(path: Path) -> str | None:
 
 
 def _worker_init(threads: int) -> None:
+    """Each worker uses ``threads`` threads (torch, imported later for SAM/DINO, reads the variable)."""
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    os.environ["MKL_NUM_THREADS"] = str(threads)
     cv2.setNumThreads(threads)
-    try:
-        import torch
-
-        torch.set_num_threads(threads)
-    except ImportError:  # pragma: no cover
-        pass
 
 
 def _run_one(task: dict) -> dict:
