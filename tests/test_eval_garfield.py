@@ -252,3 +252,26 @@ def test_bad_layouts_name_the_file(tmp_path):
         read_query_set(q, np.eye(4))
     with pytest.raises(InputError, match="expected a GARField query folder"):
         read_query_sets(tmp_path / "q" / "nothing")
+
+
+@pytest.mark.filterwarnings("ignore:__array__ implementation:DeprecationWarning")  # pycocotools on numpy 2
+@pytest.mark.parametrize("seed", [0, 1])
+def test_rle_and_polygons_agree_with_pycocotools(seed):
+    mu = pytest.importorskip("pycocotools.mask")
+    rng = np.random.default_rng(seed)
+    m = rng.random((40, 33)) < 0.5
+    m[:20, :16] = True
+    ref = mu.encode(np.asfortranarray(m.astype(np.uint8)))
+    assert rle_encode(m)["counts"] == ref["counts"].decode("ascii")
+    np.testing.assert_array_equal(rle_decode({"size": [40, 33], "counts": ref["counts"]}), m)
+    # polygons: the same pixels up to ones that the boundary passes through
+    ang = np.sort(rng.uniform(0, 2 * np.pi, 8))
+    rad = rng.uniform(4, 9, 8)
+    poly = np.stack([10 + rad * np.cos(ang), 10 + rad * np.sin(ang)], axis=1).ravel().tolist()  # star-shaped
+    theirs = mu.decode(mu.merge(mu.frPyObjects([poly], 20, 20))).astype(bool)
+    mine = polygons_decode([poly], 20, 20)
+    assert theirs.sum() > 20 and np.count_nonzero(theirs ^ mine) <= 0.1 * theirs.sum() + 2
+    rect = [0, 0, 10, 0, 10, 5, 0, 5]
+    np.testing.assert_array_equal(
+        polygons_decode([rect], 8, 12), mu.decode(mu.merge(mu.frPyObjects([rect], 8, 12))).astype(bool)
+    )

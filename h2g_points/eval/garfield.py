@@ -15,7 +15,8 @@ such folders is read as several query sets):
 ``groundtruth.json``
     COCO: ``images`` (``id`` = view index, ``width``, ``height``), ``categories`` (``id`` = hierarchy
     level, ``name``), ``annotations`` with ``image_id``, ``category_id`` and ``segmentation`` as RLE
-    (``{"size": [h, w], "counts": str | list}``, column-major, the COCO mask API's encoding) or
+    (``{"size": [h, w], "counts": str | list}``, column-major, the COCO mask API's encoding, decoded
+    here by a port of its ``rleFrString`` and checked against pycocotools) or
     polygons (``[[x0, y0, x1, y1, ...], ...]``). Masks of the same view and level are merged (OR).
 ``experiment_info.json``
     ``click_position``: the query pixel ``[x, y]`` of every view (a list of V pairs; one pair is used
@@ -332,7 +333,9 @@ def rle_decode(rle: dict, where: str = "segmentation") -> np.ndarray:
 def polygons_decode(
     polygons: Sequence[Sequence[float]], height: int, width: int, where: str = "segmentation"
 ):
-    """Boolean mask [H, W] of COCO polygons (even-odd rule; a pixel is inside when its centre is)."""
+    """Boolean mask [H, W] of COCO polygons: a pixel is inside when its centre is (even-odd rule);
+    the parts are merged. pycocotools' ``frPyObjects`` rasterises differently on the boundary: the two
+    agree exactly on axis-aligned integer polygons and up to a few boundary pixels otherwise (tested)."""
     mask = np.zeros((height, width), dtype=bool)
     ys = np.arange(height) + 0.5
     xs = np.arange(width) + 0.5
