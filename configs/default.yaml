@@ -5,7 +5,7 @@ seed: 0
 num_threads: 0
 scene: {max_side: 0, downscale: 1.0, holdout_every: 8, skip_missing: false, init_min_track_length: 2,
   init_max_error: 0.0, init_outlier_neighbors: 16, init_outlier_std: 3.0, init_opacity: 0.1, init_knn: 3,
-  densify_to: 0, max_splats: 0}
+  densify_to: 20000, max_splats: 0}
 supervision:
   proposals: builtin
   proposals_path: ''
@@ -45,16 +45,26 @@ grouping: {feature_dim: 256, curvature: 1.0, iterations: 20000, rays_per_iter: 8
   pool_per_view: 65536, init_std: 0.1, variant: hyperbolic, euclidean_temperature: 0.1, checkpoint_every: 2000}
 loss: {hierarchy_weight: 0.5, leaf_weight: 1.0, root_weight: 2.0, compact_weight: 1.0, lca_weight: 0.05,
   norm_weight: 0.01, tau_leaf: 0.22, tau_root: 0.2, tau_lca: 0.5, compact_margin: 0.1, max_norm: 4.0,
-  root_centroid: prototypes, lca_triplets: 1024, use_leaf: true, use_root: true, use_compact: true, use_lca: true}
+  root_centroid: prototypes, lca_triplets: 1024, euclidean_margin: 0.25, use_leaf: true, use_root: true,
+  use_compact: true, use_lca: true}
 export:
   levels: 3
   level_names: [coarse, medium, fine]
+  level_rule: eps
+  level_eps: []
+  eps_coarse: [4.0, 3.0, 2.0, 1.5, 1.0, 0.75]
   eps_schedule: [0.5, 0.45, 0.4, 0.35, 0.3, 0.25, 0.2, 0.175, 0.15, 0.125, 0.1, 0.09, 0.08, 0.07, 0.06,
     0.05, 0.04, 0.035, 0.03, 0.025, 0.02, 0.015, 0.01, 0.0075, 0.005, 0.0035, 0.002]
   min_cluster_size: 30
   min_samples: 30
+  cluster_selection_method: eom
+  allow_single_cluster: true
   max_nodes: 10000
   max_cluster_points: 20000
+  pca_dim: 32
+  render_top_k: 8
+  render_min_alpha: 0.5
+  overlay_opacity: 0.5
 eval:
   thresholds: 1000
   max_threshold: 0.99

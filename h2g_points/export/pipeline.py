@@ -1,0 +1,222 @@
+"""``h2g-points export WORK --out OUT``: trained features -> tree of groups -> per-level files.
+
+Reads ``WORK/colour/splats.npz`` and ``WORK/grouping/features.npz`` and writes, under ``OUT/export/``:
+
+* ``points_levels.ply``: one vertex per exported splat, ``x, y, z`` float32, ``red, green, blue``
+  uint8, ``level_0`` (coarsest) .. ``level_{L-1}`` int32 node ids (-1 = unassigned) and
+  ``splat_index`` int32 (the splat's row in splats.npz / features.npz);
+* ``level_<k>.ply``: the same vertices coloured by their group at level k (a colour per node);
+* ``hierarchy.json``: every node (``id``, ``parent``, ``children``, ``depth``, ``level``, ``size``,
+  ``eps``, ``counts`` per level), the level names and the cut rule;
+* ``features.npz``: ``tangent`` float32 [N, D], ``labels`` int32 [N, L], ``leaf`` int32 [N] (the
+  deepest node of every splat, -1 unassigned), ``xyz`` float32 [N, 3],
+  ``exported`` bool [N] (row is in the PLY files), ``clustered`` bool [N], ``curvature``, ``variant``,
+  ``level_names``: everything :mod:`h2g_points.export.query` needs;
+* ``config.yaml``: the resolved config.
+
+A splat with a non-finite position or colour is dropped from the PLY files alone; a splat with a
+non-finite feature stays in them with label -1 at every level.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from h2g_points.errors import InputError
+from h2g_points.export.hierarchy import GroupTree, build_hierarchy, first_levels
+from h2g_points.export.palette import group_colors
+from h2g_points.export.ply import write_points_ply
+from h2g_points.layout import OutDir, WorkDir
+
+LEVEL_RULES = {
+    "eps": (
+        "eps: a splat's label at level k is the deepest node of its branch made at an epsilon >= "
+        "level_bands[k].eps_min; the bands cut the epsilons at which the tree split at their largest "
+        "jumps in scale (log eps), or are export.level_eps"
+    ),
+    "depth": (
+        "depth: level k holds the nodes at tree depth k+1 (the root, every clustered splat, is depth 0); "
+        "a splat whose branch of the tree ends above depth k+1 keeps its deepest node at level k"
+    ),
+}
+LABEL_MAP_RULE = "render label maps (uint16 PNG): value = node id + 1, 0 = none"
+
+
+@dataclass
+class Features:
+    tangent: np.ndarray  # float32 [N, D]
+    curvature: float
+    variant: str
+
+
+@dataclass
+class ExportResult:
+    out: OutDir
+    tree: GroupTree
+    labels: np.ndarray  # int32 [N, L]
+    names: list[str]
+    exported: np.ndarray  # bool [N]
+    seconds: dict
+
+
+def load_features(path: str | os.PathLike, n: int | None = None) -> Features:
+    """Read ``features.npz`` (``tangent`` [N, D]; ``curvature`` and ``variant`` if present)."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: no such features file; run 'h2g-points train' first")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            if "tangent" not in data.files:
+                raise InputError(f"{path}: expected an array 'tangent' [N, D], found {sorted(data.files)}")
+            tangent = np.asarray(data["tangent"])
+            curvature = float(data["curvature"]) if "curvature" in data.files else 1.0
+            variant = str(data["variant"]) if "variant" in data.files else "hyperbolic"
+    except InputError:
+        raise
+    except Exception as exc:  # a damaged or non-npz file
+        raise InputError(f"{path}: cannot read features ({type(exc).__name__}: {exc})") from None
+    if tangent.ndim != 2 or tangent.shape[1] == 0 or not np.issubdtype(tangent.dtype, np.floating):
+        raise InputError(
+            f"{path}: 'tangent' must be a float [N, D] array, got {tangent.dtype} {list(tangent.shape)}"
+        )
+    if n is not None and tangent.shape[0] != n:
+        raise InputError(f"{path}: 'tangent' has {tangent.shape[0]} rows, expected one per splat ({n})")
+    return Features(tangent=tangent.astype(np.float32, copy=False), curvature=curvature, variant=variant)
+
+
+def hierarchy_document(
+    tree: GroupTree, labels: np.ndarray, names: list[str], rule: str = "eps", bands=None, **extra
+) -> dict:
+    """The content of hierarchy.json."""
+    levels = labels.shape[1]
+    counts = np.zeros((tree.num_nodes, levels), np.int64)
+    for k in range(levels):
+        ids, c = np.unique(labels[:, k], return_counts=True)
+        keep = ids >= 0
+        counts[ids[keep], k] = c[keep]
+    first = first_levels(labels, tree.num_nodes)
+    nodes = []
+    for i in range(tree.num_nodes):
+        nodes.append(
+            {
+                "id": i,
+                "parent": None if tree.parent[i] < 0 else int(tree.parent[i]),
+                "children": [int(c) for c in tree.children[i]],
+                "depth": int(tree.depth[i]),
+                "level": None if first[i] < 0 else int(first[i]),
+                "size": int(tree.size[i]),
+                "eps": None if not np.isfinite(tree.eps[i]) else float(tree.eps[i]),
+                "counts": [int(c) for c in counts[i]],
+            }
+        )
+    return {
+        "format": "h2g_points hierarchy 1",
+        "levels": list(names),
+        "level_rule": LEVEL_RULES[rule],
+        "level_bands": None
+        if bands is None
+        else [
+            {
+                "level": k,
+                "eps_max": None if not np.isfinite(hi) else hi,
+                "eps_min": None if not np.isfinite(lo) else lo,
+            }
+            for k, (hi, lo) in enumerate(bands)
+        ],
+        "label_maps": LABEL_MAP_RULE,
+        "num_nodes": tree.num_nodes,
+        "max_depth": tree.max_depth,
+        "capped": bool(tree.capped),
+        **extra,
+        "nodes": nodes,
+    }
+
+
+def _colors_uint8(colors: np.ndarray) -> np.ndarray:
+    return np.round(np.clip(colors, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def export_work(work: str | os.PathLike, out: str | os.PathLike, cfg=None) -> ExportResult:
+    """Cluster the work folder's per-splat features and write ``OUT/export/`` (see module doc)."""
+    from h2g_points.config import Config, save_config, to_dict
+    from h2g_points.splats import Splats
+    from h2g_points.utils.io import atomic_savez, atomic_write_json
+
+    cfg = cfg or Config()
+    ecfg = cfg.export
+    ecfg.validate()
+    w, o = WorkDir(work), OutDir(out)
+    scene_dir = w.scene_dir()
+    t0 = time.perf_counter()
+    splats = Splats.load(w.splats_file)
+    n = len(splats)
+    if n == 0:
+        raise InputError(f"{w.splats_file}: the splat file holds no splats")
+    feats = load_features(w.features_file, n)
+    means = splats.means.numpy().astype(np.float32)
+    colors = splats.colors.numpy()
+    exported = np.isfinite(means).all(axis=1) & np.isfinite(colors).all(axis=1)
+    clustered = exported & np.isfinite(feats.tangent).all(axis=1)
+    if not exported.any():
+        raise InputError(f"{w.splats_file}: no splat has a finite position and colour")
+    t1 = time.perf_counter()
+
+    tree = build_hierarchy(feats.tangent, ecfg, valid=clustered, seed=cfg.seed)
+    names = ecfg.names
+    labels = tree.level_labels(ecfg.levels, ecfg.level_rule, ecfg.level_eps)
+    bands = tree.level_bands(ecfg.levels, ecfg.level_eps) if ecfg.level_rule == "eps" else None
+    t2 = time.perf_counter()
+
+    xyz = means[exported]
+    rgb = _colors_uint8(colors[exported])
+    lab = labels[exported]
+    index = np.flatnonzero(exported).astype(np.int32)
+    comments = [f"h2g_points export; levels {', '.join(names)} (level_0 coarsest); -1 = unassigned"]
+    props = {f"level_{k}": lab[:, k].astype(np.int32) for k in range(ecfg.levels)}
+    props["splat_index"] = index
+    write_points_ply(o.points_levels, xyz, rgb, props, comments=comments)
+    for k in range(ecfg.levels):
+        write_points_ply(
+            o.level_ply(k),
+            xyz,
+            group_colors(lab[:, k]),
+            {f"level_{k}": lab[:, k].astype(np.int32), "splat_index": index},
+            comments=[f"h2g_points export; level {k} ({names[k]}) coloured by group; -1 = unassigned"],
+        )
+    atomic_savez(
+        o.features,
+        tangent=feats.tangent,
+        labels=labels,
+        leaf=tree.leaf,
+        xyz=np.where(exported[:, None], means, np.float32(np.nan)).astype(np.float32),
+        exported=exported,
+        clustered=clustered,
+        curvature=np.float32(feats.curvature),
+        variant=np.array(feats.variant),
+        level_names=np.array(names),
+    )
+    t3 = time.perf_counter()
+    seconds = {"load": t1 - t0, "hierarchy": t2 - t1, "write": t3 - t2}
+    doc = hierarchy_document(
+        tree,
+        labels,
+        names,
+        ecfg.level_rule,
+        bands,
+        num_splats=n,
+        num_exported=int(exported.sum()),
+        num_clustered=int(clustered.sum()),
+        hdbscan_fits=tree.n_hdbscan,
+        settings=to_dict(ecfg),
+        seed=cfg.seed,
+        seconds={k: round(v, 3) for k, v in seconds.items()},
+    )
+    atomic_write_json(o.hierarchy_json, doc)
+    save_config(cfg, o.export_dir / "config.yaml")
+    o.bind(scene_dir, w.root)
+    return ExportResult(out=o, tree=tree, labels=labels, names=names, exported=exported, seconds=seconds)
