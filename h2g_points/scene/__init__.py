@@ -1,1 +1,39 @@
-"""h2g_points.scene"""
+"""Scenes: COLMAP scene folders in (:func:`load_scene`), photos to COLMAP (:mod:`h2g_points.scene.sfm`),
+splat initialisation from the sparse points (:func:`init_splats`), synthetic scenes with ground truth
+(:mod:`h2g_points.scene.synth`).
+
+    scene = load_scene("data/tumbler", cfg.scene)
+    scene.views[0].K, scene.views[0].cam_from_world, scene.views[0].image
+    splats = init_splats(scene, cfg.scene, seed=0)
+
+The names are imported on first use, so that ``h2g_points.config`` (which reads
+:class:`~h2g_points.scene.config.SceneConfig`) and the CLI's ``--help`` stay light.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    "Scene": "h2g_points.scene.colmap",
+    "SparsePoints": "h2g_points.scene.colmap",
+    "View": "h2g_points.scene.colmap",
+    "load_scene": "h2g_points.scene.colmap",
+    "read_model": "h2g_points.scene.colmap",
+    "SceneConfig": "h2g_points.scene.config",
+    "init_splats": "h2g_points.scene.init",
+    "reconstruct": "h2g_points.scene.sfm",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'h2g_points.scene' has no attribute {name!r}")
+    return getattr(importlib.import_module(module), name)
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -21,11 +21,27 @@ def _size(text: str) -> tuple[int, int]:
 def register(sub) -> None:
     from h2g_points.cli import add_config_args
 
-    p = sub.add_parser("sfm", help="reconstruct a COLMAP scene from a folder of photos (pycolmap, CPU)")
-    p.add_argument("photos", metavar="PHOTOS_DIR", help="folder of photos (jpg/png)")
+    p = sub.add_parser(
+        "sfm",
+        help="reconstruct a COLMAP scene from a folder of photos (pycolmap, CPU)",
+        description=(
+            "SIFT features, matching and incremental mapping with pycolmap on the CPU, then undistortion "
+            "into SCENE_DIR/images and SCENE_DIR/sparse/0 (PINHOLE); the estimated model is kept in "
+            "SCENE_DIR/distorted/sparse/0 and a summary in SCENE_DIR/sfm.json. The scene is built in a "
+            "temporary folder and renamed into place at the end. Seed and threads: --set seed=N, "
+            "--set num_threads=N."
+        ),
+    )
+    p.add_argument("photos", metavar="PHOTOS_DIR", help="folder of photos (jpg/png/bmp/tif, sub-folders too)")
     p.add_argument("scene", metavar="SCENE_DIR", help="output scene folder (images/ and sparse/0/)")
-    p.add_argument("--matcher", choices=["exhaustive", "sequential"], default="exhaustive")
+    p.add_argument(
+        "--matcher",
+        choices=["exhaustive", "sequential"],
+        default="exhaustive",
+        help="exhaustive: every pair (default); sequential: neighbours in name order (videos, long sequences)",
+    )
     p.add_argument("--max-side", type=int, default=1600, help="longest image side for feature extraction")
+    p.add_argument("--max-features", type=int, default=8192, help="SIFT features per photo at most")
     p.add_argument("--camera-model", default="SIMPLE_RADIAL", help="COLMAP camera model to estimate")
     p.add_argument("--single-camera", action="store_true", help="all photos share one camera")
     p.add_argument("--overwrite", action="store_true", help="replace an existing reconstruction")
@@ -34,7 +50,7 @@ def register(sub) -> None:
 
     p = sub.add_parser("synth", help="write a synthetic tabletop scene with a ground-truth hierarchy")
     p.add_argument("scene", metavar="SCENE_DIR")
-    p.add_argument("--preset", default="tabletop", help="scene preset (see h2g_points.scene.synth.PRESETS)")
+    p.add_argument("--preset", default="tabletop", help="scene preset: tabletop (default) or cluttered")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--views", type=int, default=None, help="number of views (preset default if omitted)")
     p.add_argument("--size", type=_size, default=None, metavar="WxH", help="image size, e.g. 320x240")
@@ -54,11 +70,13 @@ def register(sub) -> None:
 def _sfm(args) -> int:
     from h2g_points.cli import config_from_args
 
-    config_from_args(args)
+    cfg = config_from_args(args)
     from h2g_points.scene.sfm import reconstruct
 
     if args.max_side <= 0:
         raise InputError(f"--max-side: expected a positive number of pixels, got {args.max_side}")
+    if args.max_features <= 0:
+        raise InputError(f"--max-features: expected a positive number, got {args.max_features}")
     reconstruct(
         args.photos,
         args.scene,
@@ -67,6 +85,9 @@ def _sfm(args) -> int:
         camera_model=args.camera_model,
         single_camera=args.single_camera,
         overwrite=args.overwrite,
+        max_features=args.max_features,
+        num_threads=cfg.num_threads if cfg.num_threads > 0 else -1,
+        seed=cfg.seed,
     )
     return 0
 
