@@ -137,15 +137,14 @@ def test_point_labels_agree_with_masks_and_model(scene):
         assert parent[int(c)] == b and parent[int(b)] == a
     K = rec.cameras[1].calibration_matrix()
     agree, total = np.zeros(3), 0
-    cache = {}
-    for im, pid, _xy in _observations(rec):
-        stem = Path(im.name).stem
-        labs = cache.setdefault(stem, _labels(scene, stem))
+    for im in rec.images.values():
+        labs = _labels(scene, Path(im.name).stem)
+        rows = np.array([row[p.point3D_id] for p in im.points2D if p.has_point3D()])
         T = im.cam_from_world().matrix()
-        x = T[:, :3] @ gt["xyz"][row[pid]].astype(np.float64) + T[:, 3]
-        u, v = np.floor((K @ x)[:2] / x[2]).astype(int)
-        agree += [labs[k][v, u] == gt["labels"][row[pid], k] for k in range(3)]
-        total += 1
+        x = gt["xyz"][rows].astype(np.float64) @ T[:, :3].T + T[:, 3]
+        uv = np.floor((x @ K.T)[:, :2] / x[:, 2:]).astype(int)
+        agree += [(labs[k][uv[:, 1], uv[:, 0]] == gt["labels"][rows, k]).sum() for k in range(3)]
+        total += len(rows)
     assert total > 1000
     assert (agree / total > 0.9).all(), agree / total  # misses are on silhouettes and part borders
 
@@ -191,6 +190,42 @@ def test_tracks_are_exactly_the_unoccluded_views(scene):
             mismatched += expected != (v in track)
     assert checked == 120 * len(cams)
     assert mismatched <= 0.01 * checked, mismatched
+
+
+def test_label_maps_follow_colmap_pixel_centres(scene):
+    """On part borders (where half a pixel matters) the label of pixel (i, j) is the part hit by the
+    ray that pycolmap's own camera model casts through (j + 0.5, i + 0.5), found with trimesh's
+    pure-Python ray caster."""
+    from trimesh.ray.ray_triangle import RayMeshIntersector
+
+    p, layout, cams = build_scene("tabletop", 3, SMALL["views"], SMALL["size"])
+    parts = layout.parts()
+    mesh = trimesh.util.concatenate([part.mesh for part in parts])
+    face_node = np.concatenate(
+        [np.full(len(part.mesh.faces), n) for part, n in zip(parts, synth.hierarchy_of(layout)[1][:, 2])]
+    )
+    caster = RayMeshIntersector(mesh)
+    rec = pycolmap.Reconstruction(str(scene / "sparse" / "0"))
+    cam = rec.cameras[1]
+    rng = np.random.default_rng(1)
+    agree = total = 0
+    for im in list(rec.images.values())[:3]:
+        lab = _labels(scene, Path(im.name).stem)[2]
+        border = np.zeros(lab.shape, bool)
+        border[:, 1:] |= lab[:, 1:] != lab[:, :-1]
+        border[1:] |= lab[1:] != lab[:-1]
+        ii, jj = np.nonzero(border)
+        pick = rng.choice(len(ii), size=min(150, len(ii)), replace=False)
+        ii, jj = ii[pick], jj[pick]
+        xy = cam.cam_from_img(np.stack([jj + 0.5, ii + 0.5], axis=1).astype(np.float64))
+        T = im.cam_from_world().matrix()
+        d = np.concatenate([xy, np.ones((len(xy), 1))], axis=1) @ T[:, :3]
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        c = -T[:, :3].T @ T[:, 3]
+        tri = caster.intersects_first(np.repeat(c[None], len(d), 0), d)
+        agree += int((face_node[tri] == lab[ii, jj]).sum())
+        total += len(ii)
+    assert agree >= 0.97 * total, (agree, total)
 
 
 def test_deterministic_per_seed(scene, tmp_path):
@@ -367,6 +402,14 @@ def test_failure_leaves_no_partial_scene(tmp_path, monkeypatch):
 
 def _cli(*args):
     return subprocess.run([sys.executable, "-m", "h2g_points", *args], capture_output=True, text=True)
+
+
+def test_cli_help_names_every_preset():
+    r = _cli("synth", "--help")
+    assert r.returncode == 0
+    for name in PRESETS:
+        assert name in r.stdout
+    assert "--damage" in r.stdout and "--overwrite" in r.stdout
 
 
 def test_cli_synth_and_overwrite(tmp_path):

@@ -112,7 +112,7 @@ PRESETS: dict[str, SynthPreset] = {
             room=(6.0, 6.0, 2.8),
             camera="orbit",
             hfov_deg=58.0,
-            points=9000,
+            points=16000,
         ),
         SynthPreset(
             name="cluttered",
@@ -129,7 +129,7 @@ PRESETS: dict[str, SynthPreset] = {
             room=(9.0, 8.0, 3.0),
             camera="arc",
             hfov_deg=62.0,
-            points=14000,
+            points=24000,
         ),
     )
 }

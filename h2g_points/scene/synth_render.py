@@ -33,12 +33,15 @@ class Camera:
         R, t = self.cam_from_world[:3, :3], self.cam_from_world[:3, 3]
         return -R.T @ t
 
-    def pixel_rays(self, ox: float = 0.5, oy: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
-        """World origins and unit directions [H*W,3] of the rays through (j + ox, i + oy), row-major."""
-        j, i = np.meshgrid(np.arange(self.width) + ox, np.arange(self.height) + oy)
+    def pixel_rays(self, ox: float = 0.5, oy: float = 0.5, pixels: np.ndarray | None = None):
+        """World origins and unit directions [B,3] of the rays through (j + ox, i + oy) of every pixel
+        (row-major, B = H*W) or of the flat pixel indices ``pixels`` [B]."""
+        if pixels is None:
+            pixels = np.arange(self.width * self.height)
+        i, j = np.divmod(pixels, self.width)
         K = self.K
         d_cam = np.stack(
-            [(j.ravel() - K[0, 2]) / K[0, 0], (i.ravel() - K[1, 2]) / K[1, 1], np.ones(j.size)], axis=1
+            [(j + ox - K[0, 2]) / K[0, 0], (i + oy - K[1, 2]) / K[1, 1], np.ones(len(j))], axis=1
         )
         d = d_cam @ self.cam_from_world[:3, :3]  # R^T d_cam, row-wise
         d /= np.linalg.norm(d, axis=1, keepdims=True)
@@ -175,23 +178,30 @@ def render_view(
     world: World, cam: Camera, light_pos, light_power: float, ambient: float, antialias: int, rng
 ):
     """Render one view: uint8 RGB [H,W,3] and the part index [H,W] int32 (-1: no surface) of the
-    pixel-centre rays. ``antialias`` = s shoots s x s rays per pixel for the colour."""
+    pixel-centre rays. With ``antialias`` = s > 1, pixels on a part border (a 4-neighbour has another
+    part) are shaded with s x s rays and averaged; the others with their centre ray."""
     H, W = cam.height, cam.width
     o, d = cam.pixel_rays()
     tri, t = world.cast(o, d)
     part = np.where(tri >= 0, world.face_part[np.maximum(tri, 0)], -1).astype(np.int32).reshape(H, W)
     light_pos = np.asarray(light_pos, float)
-    if antialias <= 1:
-        rgb = world.shade(o, d, tri, t, light_pos, light_power, ambient)
-    else:
-        rgb = np.zeros((H * W, 3))
+    rgb = world.shade(o, d, tri, t, light_pos, light_power, ambient)
+    if antialias > 1:
+        border = np.zeros((H, W), bool)
+        dx, dy = part[:, 1:] != part[:, :-1], part[1:] != part[:-1]
+        border[:, 1:] |= dx
+        border[:, :-1] |= dx
+        border[1:] |= dy
+        border[:-1] |= dy
+        pix = np.flatnonzero(border)
+        acc = np.zeros((len(pix), 3))
         offs = (np.arange(antialias) + 0.5) / antialias
         for oy in offs:
             for ox in offs:
-                o2, d2 = cam.pixel_rays(ox, oy)
+                o2, d2 = cam.pixel_rays(ox, oy, pix)
                 tri2, t2 = world.cast(o2, d2)
-                rgb += world.shade(o2, d2, tri2, t2, light_pos, light_power, ambient)
-        rgb /= antialias * antialias
+                acc += world.shade(o2, d2, tri2, t2, light_pos, light_power, ambient)
+        rgb[pix] = acc / antialias**2
     srgb = linear_to_srgb(rgb) + rng.normal(0.0, 0.006, rgb.shape)  # a little sensor noise
     img = np.clip(np.round(srgb * 255.0), 0, 255).astype(np.uint8).reshape(H, W, 3)
     return img, part

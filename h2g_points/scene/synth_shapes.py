@@ -347,7 +347,7 @@ def make_books(rng: np.random.Generator, name: str) -> SceneObject:
         b = _box([w, d, t], [0, 0, z + t / 2])
         yaw = rng.uniform(-0.35, 0.35)
         b.apply_transform(trimesh.transformations.rotation_matrix(yaw, [0, 0, 1]))
-        parts.append(Part(f"book_{k}", b, fam.material(str(rng.choice(["plain", "stripes"])), spread=0.0)))
+        parts.append(Part(f"book_{k}", b, fam.material(str(rng.choice(["plain", "stripes"])), spread=0.03)))
         z += t - SINK
         rmax = max(rmax, np.hypot(w, d) / 2)
     return SceneObject(name, "books", parts, radius=rmax + 0.01, height=z)
