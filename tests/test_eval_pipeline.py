@@ -97,11 +97,12 @@ def test_point_metrics_planted():
     assert point_metrics(splats, unassigned, gt_xyz, gt_labels)["levels"]["level_1"]["miou_any"] < 0.6
 
 
-def _plane_scene(tmp_path, monkeypatch, n_views=5):
+def _plane_scene(tmp_path, monkeypatch, n_views=5, n_test=None):
     cams = make_cameras(n_views)
     scene_dir = tmp_path / "scene"
     write_synthetic_gt(scene_dir, cams)
-    fake = types.SimpleNamespace(views=cams, test_views=cams[1:], root=scene_dir)
+    test = cams[1:] if n_test is None else cams[:n_test]
+    fake = types.SimpleNamespace(views=cams, test_views=test, root=scene_dir)
     import h2g_points.scene as scene_mod
 
     monkeypatch.setattr(scene_mod, "load_scene", lambda d, cfg=None: fake, raising=False)
@@ -137,6 +138,15 @@ def test_evaluate_scrambled_features_score_low(tmp_path, monkeypatch):
     m = evaluate(out, scene_dir, _cfg(queries=2, max_recall_views=1), render_fn=PlaneRenderer(scramble=True))
     assert m["completeness"]["view_wise_mean"] < 0.8
     assert m["group_recall"]["native"]["miou"] < 0.8 and m["group_recall"]["views"] == 1
+
+
+def test_too_few_held_out_views_draw_queries_from_all_views(tmp_path, monkeypatch):
+    cams, scene_dir, out = _plane_scene(tmp_path, monkeypatch, n_views=4, n_test=2)
+    render = PlaneRenderer()
+    m = evaluate(out, scene_dir, _cfg(queries=2), render_fn=render)
+    assert m["query_views_from"] == "all" and m["views"] == [c.name for c in cams[:2]]
+    assert m["completeness"]["queries"] == 2 and m["group_recall"]["views"] == 2
+    assert len(render.calls) == len(set(render.calls)) >= 3
 
 
 def test_evaluate_garfield_layout(tmp_path):

@@ -143,7 +143,7 @@ def evaluate(
         render_fn = default_renderer(work)
     t0 = time.perf_counter()
     if layout == "synthetic":
-        metrics = _evaluate_synthetic(out_dir, gt_dir, ec, render_fn, cfg.seed)
+        metrics = _evaluate_synthetic(out_dir, gt_dir, ec, render_fn, cfg.seed, cfg.scene)
     else:
         metrics = _evaluate_garfield(gt_dir, ec, render_fn, transform)
     metrics = {
@@ -198,7 +198,9 @@ def _evaluate_garfield(gt_dir: Path, ec, render_fn: RenderFn, transform) -> dict
     }
 
 
-def _evaluate_synthetic(out_dir: OutDir, gt_dir: Path, ec, render_fn: RenderFn, seed: int) -> dict:
+def _evaluate_synthetic(out_dir: OutDir, gt_dir: Path, ec, render_fn: RenderFn, seed: int, scene_cfg) -> dict:
+    import dataclasses
+
     from h2g_points.eval.points import point_metrics, read_point_labels, read_points_levels
     from h2g_points.eval.synthetic import (
         build_queries,
@@ -212,10 +214,16 @@ def _evaluate_synthetic(out_dir: OutDir, gt_dir: Path, ec, render_fn: RenderFn, 
     scene_dir = gt_dir.parent
     hier = read_hierarchy(gt_dir)
     names = [str(n) for n in hier["levels"]]
-    scene = load_scene(scene_dir, None)
+    # the training's split (holdout_every), at the ground truth's native size (no resizing)
+    scene = load_scene(scene_dir, dataclasses.replace(scene_cfg, max_side=0, downscale=1.0))
     views = scene_eval_views(scene, ec.views)
     if not views:
         raise InputError(f"{scene_dir}: the scene has no views to evaluate")
+    recall_count = len(views)  # group recall runs on the evaluated views
+    query_views, queries_from = views, ec.views
+    if len(views) < ec.query_views:  # too few held-out views for a query set: draw them from all views
+        query_views, queries_from = list(scene.views), "all"
+    views = list(views) + [v for v in query_views if all(v is not w for w in views)]
     label_cache: dict[int, np.ndarray] = {}
 
     def labels_of(i: int) -> np.ndarray:
@@ -234,10 +242,19 @@ def _evaluate_synthetic(out_dir: OutDir, gt_dir: Path, ec, render_fn: RenderFn, 
             )
     queries = []
     if gt_xyz is not None and ec.queries > 0:
+        q_index = [next(i for i, w in enumerate(views) if w is v) for v in query_views]
         queries = build_queries(
-            views, labels_of, gt_xyz, gt_labels, n_queries=ec.queries, n_views=ec.query_views, seed=seed
+            query_views,
+            lambda i: labels_of(q_index[i]),
+            gt_xyz,
+            gt_labels,
+            n_queries=ec.queries,
+            n_views=ec.query_views,
+            seed=seed,
         )
-    recall_views = list(range(len(views)))
+        for q in queries:  # indices into views
+            q.views = [q_index[v] for v in q.views]
+    recall_views = list(range(recall_count))
     if ec.max_recall_views > 0:
         recall_views = recall_views[: ec.max_recall_views]
     needed = sorted(set(recall_views) | {v for q in queries for v in q.views})
@@ -275,7 +292,8 @@ def _evaluate_synthetic(out_dir: OutDir, gt_dir: Path, ec, render_fn: RenderFn, 
         for entry in points["levels"].values():
             entry.pop("best_any", None)  # per-node detail stays out of metrics.json
     return {
-        "views": [v.name for v in views],
+        "views": [v.name for v in views[:recall_count]],
+        "query_views_from": queries_from,
         "completeness": comp,
         "group_recall": pool_recall(recalls).summary(ec.auc_budgets) if recalls else None,
         "points": points,

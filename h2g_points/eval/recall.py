@@ -83,12 +83,16 @@ def _hdbscan_labels(x: np.ndarray, leaf: _Leaf, eps: float, min_cluster_size: in
     return model.labels_
 
 
-def _nearest_centroid(x: np.ndarray, centroids: np.ndarray, chunk: int = 65536) -> np.ndarray:
-    out = np.empty(x.shape[0], dtype=np.int64)
-    c2 = np.sum(centroids * centroids, axis=1)
-    for s in range(0, x.shape[0], chunk):
-        xs = x[s : s + chunk]
-        d = c2[None, :] - 2.0 * (xs @ centroids.T)
+def _nearest_centroid(
+    x: np.ndarray, idx: np.ndarray, centroids: np.ndarray, chunk: int = 32768
+) -> np.ndarray:
+    """Index of the nearest centroid of every point x[idx] (gathered in chunks to bound memory)."""
+    out = np.empty(idx.size, dtype=np.int64)
+    c = centroids.astype(x.dtype)
+    c2 = np.sum(c.astype(np.float64) ** 2, axis=1)
+    for s in range(0, idx.size, chunk):
+        xs = x[idx[s : s + chunk]]
+        d = c2[None, :] - 2.0 * (xs @ c.T)
         out[s : s + chunk] = np.argmin(d, axis=1)
     return out
 
@@ -110,7 +114,10 @@ def recursive_hdbscan(
     Returns the candidates as sorted int64 index arrays into the N points, in creation order
     (coarse to fine). See the module docstring for the procedure.
     """
-    x_all = np.ascontiguousarray(np.asarray(features, dtype=np.float64))
+    x_all = np.asarray(features)
+    if not np.issubdtype(x_all.dtype, np.floating):
+        x_all = x_all.astype(np.float32)
+    x_all = np.ascontiguousarray(x_all)  # float32 maps stay float32 (a view is ~H*W*D*4 bytes)
     if x_all.ndim != 2:
         raise InputError(f"features: expected [N, D], got shape {list(x_all.shape)}")
     if not np.all(np.isfinite(x_all)):
@@ -137,7 +144,7 @@ def recursive_hdbscan(
                 leaf.done = True
                 next_leaves.append(leaf)
                 continue
-            xs = x_all[leaf.idx[leaf.sample]]
+            xs = x_all[leaf.idx[leaf.sample]].astype(np.float64)
             if xs.shape[0] <= min_samples:
                 leaf.done = True
                 next_leaves.append(leaf)
@@ -149,7 +156,7 @@ def recursive_hdbscan(
                 continue
             centroids = np.stack([xs[labels == k].mean(axis=0) for k in ids])
             # every pixel of the leaf gets the nearest centroid; clustered sample points keep their label
-            full = _nearest_centroid(x_all[leaf.idx], centroids)
+            full = _nearest_centroid(x_all, leaf.idx, centroids)
             lab_pos = np.searchsorted(ids, labels[labels >= 0])
             full[leaf.sample[labels >= 0]] = lab_pos
             counts = np.bincount(full, minlength=ids.size)

@@ -4,7 +4,8 @@
 - ``gt/masks/<stem>/level_<k>.png``: uint16 label maps (node id, 0 = none): every node visible in a
   view with at least ``min_pixels`` pixels is a ground-truth group of that view (group recall).
 - ``gt/point_labels.npz``: labelled points; 3D Completeness queries are drawn from them
-  (:func:`build_queries`): a point seen in ``n_views`` views (inside the image, in front of the camera,
+  (:func:`build_queries`), preferring points whose groups differ between levels: a point seen in
+  ``n_views`` views (inside the image, in front of the camera,
   and the label maps at its pixel showing its own node at every labelled level, i.e. not occluded),
   the query pixel its projection in each view, and the masks the nodes that contain it at each level.
   :func:`write_garfield_annotations` writes such queries in GARField's layout, so that the same reader
@@ -126,7 +127,15 @@ def build_queries(
         seen[idx, v] = True
         pix[idx, v] = uv[ok][match]
     rng = np.random.default_rng(seed)
-    order = rng.permutation(cand.size)
+    # prefer points whose groups differ between levels (by their GT point counts), then at random
+    distinct = np.zeros(cand.size, dtype=np.int64)
+    sizes = np.zeros((cand.size, n_levels), dtype=np.int64)
+    for k in range(n_levels):
+        ids, inv, counts = np.unique(labels[:, k], return_inverse=True, return_counts=True)
+        sizes[:, k] = np.where(labels[cand, k] > 0, counts[inv[cand]], 0)
+    for i in range(cand.size):
+        distinct[i] = np.unique(sizes[i][sizes[i] > 0]).size
+    order = np.lexsort((rng.permutation(cand.size), -distinct))
     used_leaf: set[int] = set()
     out: list[SyntheticQuery] = []
     for o in order:
@@ -153,12 +162,13 @@ def build_queries(
     return out
 
 
-def scene_eval_views(scene, which: str = "held-out") -> list:
-    """The views of a loaded scene that are evaluated ('held-out': the test views, or all if none)."""
+def scene_eval_views(scene, which: str = "held-out", at_least: int = 1) -> list:
+    """The views of a loaded scene that are evaluated: 'held-out' gives the test views (all views when
+    there are fewer than ``at_least`` of them), 'all' every view."""
     if which == "all":
         return list(scene.views)
     test = list(getattr(scene, "test_views", []) or [])
-    return test if test else list(scene.views)
+    return test if len(test) >= at_least else list(scene.views)
 
 
 def write_garfield_annotations(
@@ -188,7 +198,7 @@ def write_garfield_annotations(
     if cameras is None:
         from h2g_points.scene import load_scene
 
-        cameras = scene_eval_views(load_scene(scene_dir, None), views)
+        cameras = scene_eval_views(load_scene(scene_dir, None), views, at_least=n_views)
     xyz, labels = read_point_labels(gt_dir / "point_labels.npz")
     if labels.shape[1] != len(names):
         raise InputError(
