@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 
 def register(sub) -> None:
     from h2g_points.cli import add_config_args
@@ -19,5 +21,6 @@ def _supervise(args) -> int:
     cfg = config_from_args(args)
     from h2g_points.supervision.pipeline import supervise_scene
 
-    supervise_scene(args.scene, args.work, cfg)
+    paths = supervise_scene(args.scene, args.work, cfg)
+    print(f"supervision: {len(paths)} images in {Path(args.work) / 'supervision'} (previews in preview/)")
     return 0

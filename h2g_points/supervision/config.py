@@ -72,7 +72,11 @@ class SupervisionConfig:
     tree_mode: str = "spectral"
     """'spectral' (the paper): per root group, recursive spectral bisection over all its leaves.
     'containment': the proposals' containment forest above the leaves, spectral bisection only among
-    the children of one proposal (see h2g_points.supervision.pipeline.build_forest)."""
+    the children of one proposal (see h2g_points.supervision.pipeline.build_forest). Measured on the
+    synthetic tabletop (BENCHMARKS.md, "supervision"; triplet accuracy against the ground-truth
+    hierarchy): builtin proposals 0.60 spectral vs 0.59 containment, oracle proposals 0.83 vs 0.87.
+    No consistent win with the default builtin sources, so the paper's mode stays the default;
+    'containment' is better when the proposals themselves are good (oracle, likely SAM)."""
     flatten_gap: float = 0.0
     """Merge an internal node into its parent when their heights differ by less than this (0: binary trees)."""
     max_side: int = 0
