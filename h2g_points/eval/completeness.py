@@ -56,8 +56,12 @@ def affinity_map(tangent: np.ndarray, query_xy: Sequence[float]) -> np.ndarray:
     h, w, _ = z.shape
     row, col = query_pixel(query_xy, w, h)
     zq = z[row, col].astype(np.float64)
-    d2 = np.sum((z.astype(np.float64) - zq) ** 2, axis=-1)
-    return np.exp(-d2)
+    out = np.empty((h, w), dtype=np.float64)
+    step = max(1, (1 << 22) // max(1, w * z.shape[2]))  # rows per chunk: ~32 MB of float64 at a time
+    for r in range(0, h, step):
+        diff = z[r : r + step].astype(np.float64) - zq
+        out[r : r + step] = np.exp(-np.einsum("hwd,hwd->hw", diff, diff))
+    return out
 
 
 def iou_curve(scores: np.ndarray, gt: np.ndarray, thresholds: np.ndarray) -> np.ndarray:

@@ -14,9 +14,10 @@ on ~10^5 pixels):
   every pixel of the leaf that is not a clustered sample point (unsampled pixels and noise) is
   assigned to the nearest cluster centroid in tangent space. ``min_samples`` / ``min_cluster_size``
   apply to the sample, the 30-pixel minimum to the full pixel counts.
-- A leaf's single-linkage tree does not depend on epsilon, so it is built once per leaf and each
-  epsilon only re-selects clusters from it (``hdbscan``'s ``_tree_to_labels``); the labels equal a
-  fresh ``HDBSCAN(cluster_selection_epsilon=eps).fit`` on the same sample (tested).
+- A leaf's HDBSCAN tree (single linkage, condensed tree, stabilities) does not depend on epsilon, so
+  it is built once per leaf and each epsilon only re-selects clusters from it (``hdbscan``'s
+  ``get_clusters``); the labels equal a fresh ``HDBSCAN(cluster_selection_epsilon=eps).fit`` on the
+  same sample (tested).
 
 Scoring. For every ground-truth group the best IoU over the candidates; mIoU, R@0.50, R@0.75
 (fraction of groups with best IoU >= 0.50 / 0.75). Native uses all candidates; a budget K samples
@@ -54,20 +55,27 @@ class _Leaf:
 
 
 def _hdbscan_labels(x: np.ndarray, leaf: _Leaf, eps: float, min_cluster_size: int, min_samples: int):
-    """HDBSCAN labels of the leaf's sample at ``eps`` (-1 noise), re-using the leaf's tree."""
+    """HDBSCAN labels of the leaf's sample at ``eps`` (-1 noise), re-using the leaf's tree.
+
+    The condensed tree and its stabilities depend on min_cluster_size only, so they are computed once
+    per leaf; each epsilon then only runs the cluster selection (``get_clusters``), as
+    ``HDBSCAN.fit`` does after building the same tree.
+    """
     import hdbscan
 
     if leaf.tree is not None:
         try:
-            from hdbscan.hdbscan_ import _tree_to_labels
+            from hdbscan._hdbscan_tree import get_clusters
 
-            return _tree_to_labels(
-                x,
-                leaf.tree,
-                min_cluster_size=min_cluster_size,
+            condensed, stability = leaf.tree
+            return get_clusters(
+                condensed,
+                dict(stability),  # get_clusters rewrites the stabilities of an 'eom' selection
+                cluster_selection_method="eom",
+                allow_single_cluster=False,
                 cluster_selection_epsilon=float(eps),
             )[0]
-        except (ImportError, TypeError):  # pragma: no cover - another hdbscan version
+        except (ImportError, TypeError):  # pragma: no cover - another hdbscan version: refit
             leaf.tree = None
     algorithm = "generic" if x.shape[0] <= 8000 else "best"
     with warnings.catch_warnings():
@@ -79,7 +87,13 @@ def _hdbscan_labels(x: np.ndarray, leaf: _Leaf, eps: float, min_cluster_size: in
             algorithm=algorithm,
             core_dist_n_jobs=1,
         ).fit(x)
-    leaf.tree = getattr(model, "_single_linkage_tree", None)
+    try:
+        from hdbscan._hdbscan_tree import compute_stability, condense_tree
+
+        condensed = condense_tree(model._single_linkage_tree, min_cluster_size)
+        leaf.tree = (condensed, compute_stability(condensed))
+    except (ImportError, AttributeError, TypeError):  # pragma: no cover - another hdbscan version
+        leaf.tree = None
     return model.labels_
 
 
