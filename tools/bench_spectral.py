@@ -109,10 +109,10 @@ def main() -> int:
         lines.append("")
         lines.append(
             "The paper reports a median gap below 0.15% (mean below 0.22%) on its DINO graphs. On these "
-            "random graphs the median gap is of the same small order but the mean is larger: a few graphs "
-            "per size have gaps of 20-50%, where the sign of the Fiedler vector cuts a small, tight cluster "
-            "badly (the paper's sign rule; a sweep cut over the Fiedler order would fix these and is not "
-            "implemented). Exact time grows as 2^n while spectral stays in milliseconds."
+            "random graphs the median gap is several times larger (0.3-1.7%) and the mean larger still: a few "
+            "graphs per size have gaps of 20-50%, where the sign of the Fiedler vector cuts a small, tight "
+            "cluster badly (the paper's sign rule; a sweep cut over the Fiedler order might do better; not "
+            "tried). Exact time grows as 2^n while spectral stays in milliseconds."
         )
         update_section("spectral", "\n".join(lines))
     return 0
