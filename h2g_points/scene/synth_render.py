@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
+from h2g_points.errors import MissingExtraError
 from h2g_points.scene.synth_shapes import SMOOTH_ANGLE, Part, albedo, linear_to_srgb
 
 SHADOW_OFFSET = 1e-4  # metres: shadow rays start this far off the surface
@@ -81,7 +82,10 @@ class World:
     per-corner smooth normals (vertices are split at edges sharper than ``SMOOTH_ANGLE``)."""
 
     def __init__(self, parts: list[Part]):
-        from trimesh.ray.ray_pyembree import RayMeshIntersector
+        try:
+            from trimesh.ray.ray_pyembree import RayMeshIntersector
+        except ImportError as exc:  # pragma: no cover - embreex is a dependency on x86_64
+            raise MissingExtraError("embreex", "test", "synthetic scenes (Embree ray casting)") from exc
 
         verts, faces, vnormals, face_part = [], [], [], []
         nv = 0
