@@ -268,6 +268,10 @@ def test_presets_differ_in_layout_count_and_camera_path():
             heights.append(np.ptp(z))
             tables = [o for g in layout.groups for o in g.objects if o.kind == "table"]
             assert len(tables) == PRESETS[name].tables
+            nodes, _ = synth.hierarchy_of(layout)
+            for k in range(3):  # names are unique within a level
+                names = [n["name"] for n in nodes if n["level"] == k]
+                assert len(set(names)) == len(names), names
         counts[name] = (np.mean(objects), np.mean(spans), np.mean(heights))
         assert min(heights) > 0.3  # the camera height varies along the path
     assert counts["cluttered"][0] > counts["tabletop"][0] + 2

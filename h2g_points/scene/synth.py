@@ -144,12 +144,23 @@ class Group:
     background: bool = False
 
 
+class _Namer:
+    def __init__(self):
+        self.counts: dict[str, int] = {}
+
+    def __call__(self, kind: str) -> str:
+        k = self.counts.get(kind, 0)
+        self.counts[kind] = k + 1
+        return f"{kind}_{k}"
+
+
 @dataclass
 class Layout:
     groups: list[Group]
     center: np.ndarray  # [3] the point cameras look around
     light: np.ndarray  # [3] point light position
     keepout: list[tuple[float, float, float]]  # (x, y, radius) footprints on the floor
+    name: _Namer  # unique object names ("mug_0", "mug_1", ...)
 
     def parts(self) -> list[Part]:
         return [p for g in self.groups for o in g.objects for p in o.parts]
@@ -171,16 +182,6 @@ class SynthSummary:
 
 # ----------------------------------------------------------------------------------------------
 # layout
-
-
-class _Namer:
-    def __init__(self):
-        self.counts: dict[str, int] = {}
-
-    def __call__(self, kind: str) -> str:
-        k = self.counts.get(kind, 0)
-        self.counts[kind] = k + 1
-        return f"{kind}_{k}"
 
 
 def _free(x: float, y: float, r: float, keepout, room, margin: float = 0.05) -> bool:
@@ -256,13 +257,12 @@ def build_layout(preset: SynthPreset, rng: np.random.Generator) -> Layout:
     center = np.mean(centers, axis=0) + np.array([0.0, 0.0, 0.78])
     lx, ly = rng.uniform(-1.0, 1.0, 2)
     light = np.array([center[0] + lx, center[1] + ly, preset.room[2] - 0.3])
-    return Layout(groups, center, light, keepout)
+    return Layout(groups, center, light, keepout, name)
 
 
 def _place_floor_objects(layout: Layout, preset: SynthPreset, cams: list[Camera], rng) -> None:
     """Free-standing objects on the floor, clear of the tables, chairs and the camera path."""
-    name = _Namer()
-    name.counts = {"plant": 0, "floor_lamp": 0}
+    name = layout.name
     cam_xy = np.array([c.center[:2] for c in cams])
     n = int(rng.integers(preset.floor_objects[0], preset.floor_objects[1] + 1))
     for _ in range(n):
