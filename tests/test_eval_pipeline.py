@@ -113,6 +113,7 @@ def _plane_scene(tmp_path, monkeypatch, n_views=5, n_test=None):
     return cams, scene_dir, out
 
 
+@pytest.mark.slow
 def test_evaluate_synthetic_planted_features_score_one(tmp_path, monkeypatch):
     cams, scene_dir, out = _plane_scene(tmp_path, monkeypatch)
     render = PlaneRenderer()
@@ -149,6 +150,7 @@ def test_too_few_held_out_views_draw_queries_from_all_views(tmp_path, monkeypatc
     assert len(render.calls) == len(set(render.calls)) >= 3
 
 
+@pytest.mark.slow
 def test_evaluate_garfield_layout(tmp_path):
     cams = make_cameras(3)
     maps = [label_maps(c) for c in cams]
@@ -167,7 +169,9 @@ def test_evaluate_garfield_layout(tmp_path):
     # a transform given explicitly replaces the folder's own (here a wrong one: the views move)
     t = np.eye(4)
     t[0, 3] = 3.0
-    moved = evaluate(tmp_path / "out", tmp_path / "gt", _cfg(), transform=t, render_fn=PlaneRenderer())
+    moved = evaluate(
+        tmp_path / "out", tmp_path / "gt", _cfg(max_recall_views=1), transform=t, render_fn=PlaneRenderer()
+    )
     assert moved["completeness"]["view_wise_mean"] < 1.0
 
 
@@ -201,3 +205,38 @@ def test_cli_eval_reports_bad_gt_in_one_line(tmp_path, capsys):
     rc = main(["eval", str(tmp_path / "out"), "--gt", str(tmp_path / "nothing")])
     err = capsys.readouterr().err
     assert rc == 2 and err.strip().count("\n") == 0 and "--gt" in err
+
+
+def test_evaluate_renders_through_the_trained_field_by_default(tmp_path):
+    """OUT/run.json -> WORK: GroupingField.load(work).render_tangent on the real rasteriser."""
+    import torch
+
+    from h2g_points.layout import OutDir, WorkDir
+    from h2g_points.splats import Splats
+    from h2g_points.train.field import GroupingField
+
+    work = WorkDir(tmp_path / "work")
+    xyz, _ = plane_points(1500)
+    n = len(xyz)
+    Splats(
+        means=torch.tensor(xyz, dtype=torch.float32),
+        quats=torch.tensor([[1.0, 0.0, 0.0, 0.0]] * n),
+        scales=torch.full((n, 3), 0.05),
+        opacities=torch.full((n,), 0.9),
+        colors=torch.full((n, 3), 0.5),
+    ).save(work.splats_file)
+    GroupingField(n, feature_dim=8, generator=torch.Generator().manual_seed(0)).save_features(
+        work.features_file
+    )
+    out = OutDir(tmp_path / "out")
+    out.bind(tmp_path, work.root)
+    cams = make_cameras(3)
+    maps = [label_maps(c) for c in cams]
+    clicks = [
+        (float(np.argwhere(m[1] == 5)[0][1]) + 0.5, float(np.argwhere(m[1] == 5)[0][0]) + 0.5) for m in maps
+    ]
+    write_query_set(tmp_path / "gt", cams, clicks, {1: [m[1] == 5 for m in maps]}, {1: "fine"})
+    m = evaluate(out.root, tmp_path / "gt", _cfg(max_recall_views=1))
+    v = m["completeness"]["levels"]["fine"]["view_wise"]
+    assert 0.0 < v <= 1.0 and m["group_recall"]["groups"] == 1 and m["group_recall"]["views"] == 1
+    assert out.metrics_json.exists() and out.metrics_md.exists()

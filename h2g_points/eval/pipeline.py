@@ -37,8 +37,9 @@ from h2g_points.utils.progress import progress
 RenderFn = Callable[[object], np.ndarray]
 
 
-def default_renderer(work_dir: str | os.PathLike) -> RenderFn:
-    """Tangent maps through the trained grouping field of ``work_dir`` (the training stage's API)."""
+def default_renderer(work_dir: str | os.PathLike, top_k: int = 8) -> RenderFn:
+    """Tangent maps through the trained grouping field of ``work_dir`` (the training stage's API:
+    ``GroupingField.load(work).render_tangent(camera, splats, top_k)`` -> (tangent, alpha))."""
     try:
         from h2g_points.train.field import GroupingField
     except ImportError as exc:  # until the training stage provides it
@@ -57,7 +58,9 @@ def default_renderer(work_dir: str | os.PathLike) -> RenderFn:
 
     def render(camera) -> np.ndarray:
         with torch.no_grad():
-            t = field.render_tangent(camera, splats)
+            t = field.render_tangent(camera, splats, top_k=top_k)
+        if isinstance(t, tuple):  # (tangent [H, W, D], alpha [H, W])
+            t = t[0]
         return t.detach().cpu().numpy() if hasattr(t, "detach") else np.asarray(t)
 
     return render
@@ -140,7 +143,7 @@ def evaluate(
     layout, gt_dir = _resolve_gt(gt)
     if render_fn is None:
         _, work = out_dir.read_binding()
-        render_fn = default_renderer(work)
+        render_fn = default_renderer(work, top_k=cfg.grouping.top_k)
     t0 = time.perf_counter()
     if layout == "synthetic":
         metrics = _evaluate_synthetic(out_dir, gt_dir, ec, render_fn, cfg.seed, cfg.scene)
@@ -181,7 +184,7 @@ def _evaluate_garfield(gt_dir: Path, ec, render_fn: RenderFn, transform) -> dict
         for vi, cam in enumerate(qs.cameras):
             tangent = _render(render_fn, cam)
             maps.append(affinity_map(tangent, qs.clicks[vi]))
-            if qs.all_masks[vi]:
+            if qs.all_masks[vi] and (ec.max_recall_views <= 0 or len(recalls) < ec.max_recall_views):
                 recalls.append(_recall(tangent, qs.all_masks[vi], ec, seed=ec.base_seed + 1000 * qi + vi))
             del tangent
             bar.update(1)
