@@ -44,7 +44,7 @@ grouping: {feature_dim: 256, curvature: 1.0, iterations: 20000, rays_per_iter: 8
   warmup: 1000, weight_decay: 1.0e-06, grad_clip: 1.0, top_k: 8, min_alpha: 0.5, head: none, splat_dim: 0,
   pool_per_view: 65536, init_std: 0.1, variant: hyperbolic, euclidean_temperature: 0.1, checkpoint_every: 2000}
 loss: {hierarchy_weight: 0.5, leaf_weight: 1.0, root_weight: 2.0, compact_weight: 1.0, lca_weight: 0.05,
-  norm_weight: 0.01, tau_leaf: 0.22, tau_root: 0.2, tau_lca: 0.5, compact_margin: 0.1, max_norm: 4.0,
+  norm_weight: 0.1, tau_leaf: 0.22, tau_root: 0.2, tau_lca: 0.5, compact_margin: 0.25, max_norm: 4.0,
   root_centroid: prototypes, lca_triplets: 1024, euclidean_margin: 0.25, use_leaf: true, use_root: true,
   use_compact: true, use_lca: true}
 export:

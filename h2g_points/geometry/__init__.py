@@ -1,1 +1,37 @@
-"""h2g_points.geometry"""
+"""h2g_points.geometry: the Lorentz model of hyperbolic space (:mod:`h2g_points.geometry.lorentz`)."""
+
+from h2g_points.geometry import lorentz
+from h2g_points.geometry.lorentz import (
+    distance,
+    distance0,
+    einstein_midpoint,
+    exp0,
+    exterior_angle,
+    from_klein,
+    inner,
+    lca_depth,
+    log0,
+    origin,
+    pairwise_exterior_angle,
+    project,
+    segment_einstein_midpoint,
+    to_klein,
+)
+
+__all__ = [
+    "lorentz",
+    "distance",
+    "distance0",
+    "einstein_midpoint",
+    "exp0",
+    "exterior_angle",
+    "from_klein",
+    "inner",
+    "lca_depth",
+    "log0",
+    "origin",
+    "pairwise_exterior_angle",
+    "project",
+    "segment_einstein_midpoint",
+    "to_klein",
+]

@@ -79,25 +79,48 @@ class GroupingConfig:
 
 @dataclass
 class LossConfig:
-    """The hierarchy objective (paper Sec. 3.2); switches off a term for the ablations."""
+    """The hierarchy objective (paper Sec. 3.2), see :func:`h2g_points.train.losses.hierarchy_loss`:
+    ``total = hierarchy_weight * (leaf_weight L_leaf + root_weight L_root + compact_weight L_comp
+    + lca_weight L_LCA) + norm_weight L_norm``; the ``use_*`` switches drop a term (the ablations).
+
+    The paper's "hierarchy loss is weighted by 0.5" is read as a factor on the four hierarchy terms
+    together (with their relative weights 1.0 / 2.0 / 1.0 / 0.05), the max-norm regulariser outside.
+    Values not given by the paper (compact_margin, max_norm, norm_weight, euclidean_margin) were
+    chosen at curvature c = 1 on a toy hierarchy (14 leaves, 3 roots, free features, Adam): see the
+    field notes. Distances are hyperbolic distances at the configured curvature.
+    """
 
     hierarchy_weight: float = 0.5
+    """The paper's "hierarchy loss is weighted by 0.5": multiplies the four hierarchy terms."""
     leaf_weight: float = 1.0
+    """Leaf angle term (the paper gives no separate weight: 1.0 inside the hierarchy loss)."""
     root_weight: float = 2.0
     compact_weight: float = 1.0
     lca_weight: float = 0.05
-    norm_weight: float = 0.01
+    norm_weight: float = 0.1
+    """Weight of the max-norm regulariser (outside hierarchy_weight). At 0.01 the squared hinge
+    barely acts (on the toy the radius ran 0.4 past a max_norm of 1.5); 0.1 holds it within ~0.2."""
     tau_leaf: float = 0.22
     tau_root: float = 0.20
     tau_lca: float = 0.5
-    compact_margin: float = 0.1
-    """Compactness margin epsilon in hyperbolic distance (not given by the paper)."""
+    compact_margin: float = 0.25
+    """Compactness margin epsilon (hyperbolic distance; not given by the paper). At c = 1 trained leaf
+    prototypes sit ~1.5-2 apart at radius ~1.5-2; rays inside 0.25 of their prototype are left to the
+    angle losses. On the toy 0.25 gave tighter leaves (95th-percentile ray-prototype distance ~0.3)
+    and wider gaps than 0.1 (the pull fights the angle term, whose angle is ill-conditioned right at
+    the prototype) or 0.5 (~0.56)."""
     max_norm: float = 4.0
-    """Max-norm regulariser: penalise tangent norms |log0(s)| above this."""
+    """Max-norm regulariser: penalise ``ReLU(|log0(s)| - max_norm)^2``, the distance from the origin.
+    Trained toy features sit at radius ~1.5-2.5, so 4 only stops drift; it also keeps space
+    coordinates below sinh(4) ~ 27 at c = 1, where float32 pairwise angles stay accurate."""
     root_centroid: str = "prototypes"
-    """Root centroid: 'prototypes' (midpoint of leaf prototypes, the paper's text) or 'rays' (its formula)."""
+    """Root centroid: 'prototypes' (midpoint of leaf prototypes, the paper's text; every leaf counts
+    once) or 'rays' (the midpoint of the root's rays, its formula)."""
     lca_triplets: int = 1024
     """Triplets sampled per batch for the LCA ordering loss."""
+    euclidean_margin: float = 0.25
+    """Compactness margin of the Euclidean variant: chord distance on the unit sphere (orthogonal
+    leaves are 1.41 apart; 0.25 plays the part compact_margin plays in hyperbolic space)."""
     use_leaf: bool = True
     use_root: bool = True
     use_compact: bool = True
@@ -111,3 +134,18 @@ class LossConfig:
         for name in ("tau_leaf", "tau_root", "tau_lca"):
             if getattr(self, name) <= 0:
                 raise InputError(f"config key 'loss.{name}': expected > 0, got {getattr(self, name)}")
+        for name in (
+            "hierarchy_weight",
+            "leaf_weight",
+            "root_weight",
+            "compact_weight",
+            "lca_weight",
+            "norm_weight",
+            "compact_margin",
+            "max_norm",
+            "euclidean_margin",
+        ):
+            if getattr(self, name) < 0:
+                raise InputError(f"config key 'loss.{name}': expected >= 0, got {getattr(self, name)}")
+        if self.lca_triplets < 0:
+            raise InputError(f"config key 'loss.lca_triplets': expected >= 0, got {self.lca_triplets}")

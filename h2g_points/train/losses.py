@@ -1,0 +1,474 @@
+"""The hierarchy losses of the paper (Sec. 3.2) over a batch of ray features, and a Euclidean baseline.
+
+A batch is ``s: [B, D+1]`` ray features on the Lorentz hyperboloid (curvature ``c``), their leaf
+labels ``[B]`` (int, a subset of ``0..L-1`` of one image's forest) and the image's :class:`Forest`.
+
+    forest = Forest.from_parents(sup.parents, n_leaves)
+    total, parts = hierarchy_loss(s, leaf_labels, forest, cfg.loss, c, generator=g)
+
+Terms (each a function here, combined by :func:`hierarchy_loss`):
+
+- prototypes ``p_l``: Einstein midpoints of the rays of each observed leaf (:func:`batch_prototypes`);
+- ``L_leaf`` (:func:`leaf_angle_loss`): every ray classified against the observed leaf prototypes,
+  logits ``-theta(p_v, s_r) / tau_leaf``;
+- ``L_root`` (:func:`root_angle_loss`): every observed prototype classified against root centroids,
+  logits ``-theta(q_rho, p_l) / tau_root``;
+- ``L_comp`` (:func:`compactness_loss`): ``ReLU(d(s_r, sg(p_{y_r})) - epsilon)^2``;
+- ``L_LCA`` (:func:`lca_order_loss`): softmax ranking of ``d_o(i,j)`` above ``d_o(i,k)``, ``d_o(j,k)``
+  for triplets from :func:`sample_lca_triplets`;
+- ``L_norm`` (:func:`max_norm_loss`): ``ReLU(|log0(s_r)| - max_norm)^2``.
+
+Leaf labels are relabelled to the observed set internally, so every loss is invariant to a
+permutation of leaf ids (with the forest permuted alike). A term with nothing to compare (one observed
+leaf, one observed root, no valid triplet) is exactly 0, with zero and finite gradients.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from h2g_points.errors import InputError
+from h2g_points.geometry import lorentz
+from h2g_points.train.config import LossConfig
+
+__all__ = [
+    "Forest",
+    "BatchPrototypes",
+    "batch_prototypes",
+    "leaf_angle_loss",
+    "root_angle_loss",
+    "compactness_loss",
+    "sample_lca_triplets",
+    "lca_order_loss",
+    "max_norm_loss",
+    "hierarchy_loss",
+    "euclidean_loss",
+]
+
+
+# ----------------------------------------------------------------------------------------------
+# the forest
+
+
+@dataclass(frozen=True)
+class Forest:
+    """One image's hierarchy forest over ``L`` leaves and ``I`` internal nodes (``N = L + I``).
+
+    Nodes ``0..L-1`` are the leaves, ``L..N-1`` internal nodes; ``parents[n]`` is -1 at roots. Besides
+    roots and depths it holds what triplet sampling needs: leaves sorted so that the leaves under
+    every node are one contiguous run ``order[lo[n]:hi[n]]``, and every leaf's ancestor at every depth.
+    All tensors are int64 on the CPU.
+    """
+
+    parents: Tensor  # [N]
+    n_leaves: int
+    roots: Tensor  # [N] root node of every node (a root is its own)
+    depths: Tensor  # [N] root = 0
+    order: Tensor  # [L] leaf ids in depth-first order
+    lo: Tensor  # [N] first position (in `order`) of the node's leaves
+    hi: Tensor  # [N] one past the last position (lo == hi: no leaf below)
+    ancestors: Tensor  # [L, max_depth + 1] ancestor of each leaf at each depth, -1 below the leaf
+    lca_nodes: Tensor  # [P] internal nodes with a parent and >= 2 children: candidate LCAs of (i, j)
+
+    @property
+    def n_nodes(self) -> int:
+        return int(self.parents.numel())
+
+    @property
+    def leaf_roots(self) -> Tensor:
+        """Root node of every leaf ``[L]``."""
+        return self.roots[: self.n_leaves]
+
+    @classmethod
+    def from_parents(cls, parents, n_leaves: int) -> Forest:
+        """Build from ``parents [L+I]`` (leaves first, then internal nodes, -1 at roots), e.g. an
+        ``ImageSupervision.parents``. Raises :class:`InputError` for a parent out of range, a leaf
+        with children, or a cycle."""
+        par = torch.as_tensor(np.asarray(parents) if not isinstance(parents, Tensor) else parents)
+        if par.dim() != 1 or par.dtype.is_floating_point or par.dtype == torch.bool:
+            raise InputError(
+                f"parents: expected a 1-D integer array [L+I], got {tuple(par.shape)} {par.dtype}"
+            )
+        par = par.detach().to("cpu", torch.int64)
+        N, L = int(par.numel()), int(n_leaves)
+        if not 1 <= L <= N:
+            raise InputError(f"n_leaves: expected 1..{N} (the length of parents), got {n_leaves}")
+        bad = (par < -1) | (par >= N)
+        if bool(bad.any()):
+            n = int(bad.nonzero()[0, 0])
+            raise InputError(f"parents: expected values in -1..{N - 1}, got parents[{n}] = {int(par[n])}")
+        leafpar = (par >= 0) & (par < L)
+        if bool(leafpar.any()):
+            n = int(leafpar.nonzero()[0, 0])
+            raise InputError(
+                f"parents: leaves 0..{L - 1} cannot have children, got parents[{n}] = {int(par[n])}"
+            )
+        # depths and roots by walking all chains up at once (at most N steps)
+        depths = torch.zeros(N, dtype=torch.int64)
+        roots = torch.arange(N)
+        cur = par.clone()
+        for _ in range(N + 1):
+            up = cur >= 0
+            if not bool(up.any()):
+                break
+            depths += up.long()
+            roots = torch.where(up, cur, roots)
+            cur = torch.where(up, par[cur.clamp_min(0)], cur)
+        else:
+            n = int((cur >= 0).nonzero()[0, 0])
+            raise InputError(f"parents: expected a forest, got a cycle through node {n}")
+        # every leaf's ancestor at every depth
+        dmax = int(depths[:L].max())
+        anc = torch.full((L, dmax + 1), -1, dtype=torch.int64)
+        leaf = torch.arange(L)
+        node = leaf.clone()
+        for k in range(dmax + 1):
+            alive = node >= 0
+            anc[leaf[alive], depths[node[alive]]] = node[alive]
+            if k < dmax:
+                node = torch.where(alive, par[node.clamp_min(0)], node)
+        # depth-first leaf order: sorting root-to-leaf paths lexicographically makes every subtree's
+        # leaves one contiguous run
+        keys = anc.numpy()
+        order = torch.from_numpy(np.lexsort(keys[:, ::-1].T).astype(np.int64))
+        pos = torch.empty(L, dtype=torch.int64)
+        pos[order] = torch.arange(L)
+        valid = anc >= 0
+        nodes_flat = anc[valid]
+        pos_flat = pos.unsqueeze(1).expand_as(anc)[valid]
+        lo = torch.full((N,), L, dtype=torch.int64).scatter_reduce(0, nodes_flat, pos_flat, "amin")
+        hi = torch.zeros(N, dtype=torch.int64).scatter_reduce(0, nodes_flat, pos_flat + 1, "amax")
+        lo = torch.minimum(lo, hi)  # nodes without leaves: empty run
+        n_children = torch.zeros(N, dtype=torch.int64).index_add_(
+            0, par[par >= 0], torch.ones(int((par >= 0).sum()), dtype=torch.int64)
+        )
+        is_cand = (torch.arange(N) >= L) & (par >= 0) & (n_children >= 2)
+        return cls(
+            parents=par,
+            n_leaves=L,
+            roots=roots,
+            depths=depths,
+            order=order,
+            lo=lo,
+            hi=hi,
+            ancestors=anc,
+            lca_nodes=is_cand.nonzero().flatten(),
+        )
+
+
+# ----------------------------------------------------------------------------------------------
+# prototypes
+
+
+@dataclass
+class BatchPrototypes:
+    """The observed leaves of a batch and their Einstein-midpoint prototypes."""
+
+    leaves: Tensor  # [M] observed leaf ids (sorted), into 0..L-1
+    inverse: Tensor  # [B] each ray's index into `leaves`
+    prototypes: Tensor  # [M, D+1] on the hyperboloid
+    counts: Tensor  # [M] rays per observed leaf
+
+
+def _check_batch(s: Tensor, leaf_labels: Tensor, n_leaves: int | None, name: str = "s") -> None:
+    if s.dim() != 2 or s.shape[0] == 0 or s.shape[1] < 2:
+        raise InputError(f"{name}: expected ray features [B, D+1] with B >= 1, got {tuple(s.shape)}")
+    if not s.dtype.is_floating_point:
+        raise InputError(f"{name}: expected a float tensor, got {s.dtype}")
+    if leaf_labels.shape != (s.shape[0],) or leaf_labels.dtype.is_floating_point:
+        raise InputError(
+            f"leaf_labels: expected integer labels [B] with B={s.shape[0]}, got "
+            f"{tuple(leaf_labels.shape)} {leaf_labels.dtype}"
+        )
+    lo, hi = int(leaf_labels.min()), int(leaf_labels.max())
+    if lo < 0 or (n_leaves is not None and hi >= n_leaves):
+        top = "" if n_leaves is None else f"..{n_leaves - 1}"
+        raise InputError(f"leaf_labels: expected values in 0{top} (leaves of the forest), got {lo}..{hi}")
+
+
+def batch_prototypes(s: Tensor, leaf_labels: Tensor, c=1.0) -> BatchPrototypes:
+    """Leaf prototypes ``p_l = E_mid({s_r : y_r = l})`` of the observed leaves (segmented, no loop)."""
+    _check_batch(s, leaf_labels, None)
+    leaves, inverse, counts = torch.unique(leaf_labels.long(), return_inverse=True, return_counts=True)
+    protos = lorentz.segment_einstein_midpoint(s, inverse, int(leaves.numel()), c)
+    return BatchPrototypes(leaves, inverse, protos, counts)
+
+
+def _zero(s: Tensor) -> Tensor:
+    """A 0 connected to the graph of ``s`` (so that ``backward()`` works when every term is 0)."""
+    return s.reshape(-1)[:1].sum() * 0.0
+
+
+def _angle_ce(query: Tensor, refs: Tensor, target: Tensor, c, tau: float) -> Tensor:
+    """Cross-entropy of classifying ``query [Q, D+1]`` against ``refs [K, D+1]`` with logits
+    ``-theta(ref, query) / tau``; the target entries use the precise elementwise angle."""
+    theta = lorentz.pairwise_exterior_angle(refs, query, c)  # [Q, K]
+    theta_t = lorentz.exterior_angle(refs[target], query, c)  # [Q]
+    theta = theta.scatter(1, target.unsqueeze(1), theta_t.unsqueeze(1))
+    return F.cross_entropy(-theta / tau, target)
+
+
+def leaf_angle_loss(s: Tensor, protos: BatchPrototypes, c=1.0, tau: float = 0.22) -> Tensor:
+    """``L_leaf``: mean over rays of ``-log softmax_v(-theta(p_v, s_r) / tau)[y_r]`` over the observed
+    leaves; 0 when only one leaf is observed."""
+    if protos.leaves.numel() < 2:
+        return _zero(s)
+    return _angle_ce(s, protos.prototypes, protos.inverse, c, tau)
+
+
+def root_angle_loss(
+    s: Tensor,
+    protos: BatchPrototypes,
+    forest: Forest,
+    c=1.0,
+    tau: float = 0.20,
+    centroid: str = "prototypes",
+) -> Tensor:
+    """``L_root``: mean over observed leaves of ``-log softmax_rho(-theta(q_rho, p_l) / tau)[root(l)]``.
+
+    The root centroid ``q_rho`` is the Einstein midpoint of the observed prototypes under rho
+    (``centroid="prototypes"``, the paper's text: every leaf counts once, so large leaves do not
+    dominate the root's direction; the default) or of all rays under rho (``"rays"``, the paper's
+    formula). 0 when only one root is observed.
+    """
+    roots = forest.leaf_roots.to(protos.leaves.device)[protos.leaves]  # [M] root node per leaf
+    uroots, rinv = torch.unique(roots, return_inverse=True)
+    R = int(uroots.numel())
+    if R < 2:
+        return _zero(s)
+    if centroid == "prototypes":
+        q = lorentz.segment_einstein_midpoint(protos.prototypes, rinv, R, c)
+    elif centroid == "rays":
+        q = lorentz.segment_einstein_midpoint(s, rinv[protos.inverse], R, c)
+    else:
+        raise InputError(f"centroid: expected 'prototypes' or 'rays', got {centroid!r}")
+    return _angle_ce(protos.prototypes, q, rinv, c, tau)
+
+
+def compactness_loss(s: Tensor, protos: BatchPrototypes, c=1.0, margin: float = 0.5) -> Tensor:
+    """``L_comp``: mean over rays of ``ReLU(d(s_r, sg(p_{y_r})) - margin)^2`` (prototype detached)."""
+    target = protos.prototypes.detach()[protos.inverse]
+    d = lorentz.distance(s, target, c)
+    return F.relu(d - margin).square().mean()
+
+
+# ----------------------------------------------------------------------------------------------
+# LCA ordering
+
+
+def _nth_observed(cum: Tensor, start: Tensor, r: Tensor) -> Tensor:
+    """Position of the r-th (0-based) observed leaf at or after position ``start``; ``cum[p]`` counts
+    the observed leaves at positions ``< p``."""
+    return torch.searchsorted(cum, cum[start] + r + 1) - 1
+
+
+def _pick_two_ranges(cum: Tensor, a0: Tensor, a1: Tensor, b0: Tensor, b1: Tensor, u: Tensor) -> Tensor:
+    """A uniform observed position in ``[a0, a1) U [b0, b1)`` (at least one observed), from ``u ~ U[0,1)``."""
+    n1 = cum[a1] - cum[a0]
+    tot = n1 + cum[b1] - cum[b0]
+    r = torch.minimum((u * tot).long(), tot - 1)
+    first = r < n1
+    start = torch.where(first, a0, b0)
+    return _nth_observed(cum, start, torch.where(first, r, r - n1))
+
+
+def sample_lca_triplets(
+    forest: Forest, leaves: Tensor, n: int, generator: torch.Generator | None = None
+) -> Tensor:
+    """``n`` triplets ``(i, j, k)`` of observed leaves for the LCA ordering loss, as indices into
+    ``leaves`` (the observed leaf ids) -> ``[n, 3]`` int64, or ``[0, 3]`` when none is valid.
+
+    The paper's rule "i and j come from the same parent, k from a different sibling branch under the
+    same grandparent", read with "parent" = the LCA of i and j (so it also applies to binary trees,
+    where two leaves rarely share their direct parent): pick an internal node P (uniformly among those
+    with a parent G, observed leaves under >= 2 of its children and an observed leaf under G outside
+    P), then i uniformly among the observed leaves under P, j uniformly among those under another
+    child of P (so LCA(i, j) = P), and k uniformly among the observed leaves under G but not under P
+    (so LCA(i, k) = LCA(j, k) = G, above P). Vectorised over triplets (prefix counts over the forest's
+    depth-first leaf order and ``searchsorted``); ``generator`` makes it deterministic.
+    """
+    dev = leaves.device
+    leaves = leaves.detach().to("cpu", torch.int64)
+    L = forest.n_leaves
+    none = torch.zeros((0, 3), dtype=torch.int64, device=dev)
+    if n <= 0 or leaves.numel() < 3 or forest.lca_nodes.numel() == 0:
+        return none
+    obs = torch.zeros(L, dtype=torch.bool)
+    obs[leaves] = True
+    cum = torch.zeros(L + 1, dtype=torch.int64)
+    cum[1:] = torch.cumsum(obs[forest.order].long(), 0)
+    cnt = cum[forest.hi] - cum[forest.lo]  # observed leaves under each node
+    par = forest.parents
+    child = (par >= 0) & (cnt > 0)
+    busy = torch.zeros(forest.n_nodes, dtype=torch.int64).index_add_(
+        0, par[child], torch.ones(int(child.sum()), dtype=torch.int64)
+    )
+    P = forest.lca_nodes
+    G = par[P]
+    ok = (busy[P] >= 2) & (cnt[G] > cnt[P])
+    P = P[ok]
+    if P.numel() == 0:
+        return none
+    P = P[torch.randint(int(P.numel()), (n,), generator=generator)]
+    G = par[P]
+    u = torch.rand((n, 3), generator=generator, dtype=torch.float64)
+    lo, hi = forest.lo, forest.hi
+    r = torch.minimum((u[:, 0] * cnt[P]).long(), cnt[P] - 1)
+    leaf_i = forest.order[_nth_observed(cum, lo[P], r)]
+    C = forest.ancestors[leaf_i, forest.depths[P] + 1]  # the child of P holding i
+    leaf_j = forest.order[_pick_two_ranges(cum, lo[P], lo[C], hi[C], hi[P], u[:, 1])]
+    leaf_k = forest.order[_pick_two_ranges(cum, lo[G], lo[P], hi[P], hi[G], u[:, 2])]
+    local = torch.full((L,), -1, dtype=torch.int64)
+    local[leaves] = torch.arange(leaves.numel())
+    return torch.stack([local[leaf_i], local[leaf_j], local[leaf_k]], dim=1).to(dev)
+
+
+def lca_order_loss(prototypes: Tensor, triplets: Tensor, c=1.0, tau: float = 0.5) -> Tensor:
+    """``L_LCA``: mean over triplets of ``-log softmax(d_o(i,j), d_o(i,k), d_o(j,k)) / tau)[0]``;
+    ``triplets [T, 3]`` index ``prototypes [M, D+1]``. 0 when ``T == 0``."""
+    if triplets.numel() == 0:
+        return _zero(prototypes)
+    pi, pj, pk = (prototypes[triplets[:, a]] for a in range(3))
+    d = torch.stack(
+        [lorentz.lca_depth(pi, pj, c), lorentz.lca_depth(pi, pk, c), lorentz.lca_depth(pj, pk, c)], dim=1
+    )
+    return -torch.log_softmax(d / tau, dim=1)[:, 0].mean()
+
+
+def max_norm_loss(s: Tensor, c=1.0, max_norm: float = 4.0) -> Tensor:
+    """``L_norm``: mean of ``ReLU(|log0(s_r)| - max_norm)^2`` (``|log0(s)|`` = distance from the origin)."""
+    return F.relu(lorentz.distance0(s, c) - max_norm).square().mean()
+
+
+# ----------------------------------------------------------------------------------------------
+# the objective
+
+
+def hierarchy_loss(
+    s: Tensor,
+    leaf_labels: Tensor,
+    forest: Forest,
+    cfg: LossConfig,
+    c=1.0,
+    generator: torch.Generator | None = None,
+) -> tuple[Tensor, dict[str, Tensor]]:
+    """The paper's objective for one image's batch of rays -> ``(total, parts)``.
+
+    ``total = hierarchy_weight * (leaf_weight L_leaf + root_weight L_root + compact_weight L_comp
+    + lca_weight L_LCA) + norm_weight L_norm``.
+
+    How "the hierarchy loss is weighted by 0.5" reads: the paper's overall objective is
+    ``sum_t lambda_t L_t`` with, in its appendix, "hierarchy loss weighted by 0.5" next to
+    "compactness weight 1.0, root coarse weight 2.0, LCA order weight 0.05" (and no separate leaf
+    weight). We read 0.5 as a factor on the whole hierarchy objective, the four terms with their
+    relative weights (leaf 1.0 implicit), i.e. ``lambda_leaf = 0.5, lambda_root = 1.0,
+    lambda_comp = 0.5, lambda_LCA = 0.025``, as GARField weights its grouping loss as a whole; the
+    max-norm regulariser "does not define hierarchy relations" and stays outside with its own weight.
+
+    A term whose ``use_*`` flag is off is skipped (reported as 0). ``parts`` holds detached scalars:
+    ``leaf, root, compact, lca, norm, total`` and the counts ``n_leaves, n_roots, n_triplets``.
+    ``s [B, D+1]`` on the hyperboloid of curvature ``c``; ``leaf_labels [B]`` in ``0..L-1``.
+    """
+    _check_batch(s, leaf_labels, forest.n_leaves)
+    protos = batch_prototypes(s, leaf_labels, c)
+    zero = _zero(s)
+    leaf = leaf_angle_loss(s, protos, c, cfg.tau_leaf) if cfg.use_leaf else zero
+    root = root_angle_loss(s, protos, forest, c, cfg.tau_root, cfg.root_centroid) if cfg.use_root else zero
+    comp = compactness_loss(s, protos, c, cfg.compact_margin) if cfg.use_compact else zero
+    n_trip = 0
+    if cfg.use_lca:
+        trip = sample_lca_triplets(forest, protos.leaves, cfg.lca_triplets, generator)
+        n_trip = int(trip.shape[0])
+        lca = lca_order_loss(protos.prototypes, trip, c, cfg.tau_lca)
+    else:
+        lca = zero
+    norm = max_norm_loss(s, c, cfg.max_norm) if cfg.norm_weight > 0 else zero
+    hier = cfg.leaf_weight * leaf + cfg.root_weight * root + cfg.compact_weight * comp + cfg.lca_weight * lca
+    total = cfg.hierarchy_weight * hier + cfg.norm_weight * norm
+    n_roots = int(torch.unique(forest.leaf_roots[protos.leaves.cpu()]).numel())
+    parts = _parts(
+        s,
+        leaf=leaf,
+        root=root,
+        compact=comp,
+        lca=lca,
+        norm=norm,
+        total=total,
+        n_leaves=protos.leaves.numel(),
+        n_roots=n_roots,
+        n_triplets=n_trip,
+    )
+    return total, parts
+
+
+def _parts(ref: Tensor, **values) -> dict[str, Tensor]:
+    out = {}
+    for k, v in values.items():
+        if isinstance(v, Tensor):
+            out[k] = v.detach().to(ref.dtype).reshape(())
+        else:
+            out[k] = torch.tensor(float(v), dtype=ref.dtype, device=ref.device)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Euclidean baseline
+
+
+def euclidean_loss(
+    f: Tensor,
+    leaf_labels: Tensor,
+    forest: Forest,
+    cfg: LossConfig,
+    temperature: float = 0.1,
+) -> tuple[Tensor, dict[str, Tensor]]:
+    """The "Euclidean variant": the same supervision on the unit sphere, no hyperbolic geometry.
+
+    ``f [B, D]`` ray features, l2-normalised here (idempotent for unit vectors). Leaf prototypes are
+    the normalised means of their rays; ``L_leaf`` classifies every ray against the observed leaf
+    prototypes with cosine logits ``f.p_v / temperature``; ``L_root`` classifies every prototype
+    against root prototypes (normalised mean of the root's leaf prototypes, or of its rays with
+    ``cfg.root_centroid == "rays"``) with the same temperature; ``L_comp`` (if ``cfg.use_compact``) is
+    ``ReLU(|f_r - sg(p_{y_r})| - cfg.euclidean_margin)^2`` with the chord distance on the sphere.
+    ``total = hierarchy_weight * (leaf_weight L_leaf + root_weight L_root + compact_weight L_comp)``;
+    there is no LCA term (no notion of depth on the sphere) and no norm term (unit norm by
+    construction). Returns ``(total, parts)`` like :func:`hierarchy_loss`.
+    """
+    _check_batch(f, leaf_labels, forest.n_leaves, name="f")
+    fn = F.normalize(f, dim=-1, eps=1e-12)
+    leaves, inverse = torch.unique(leaf_labels.long(), return_inverse=True)
+    M = int(leaves.numel())
+    sums = fn.new_zeros(M, fn.shape[1]).index_add_(0, inverse, fn)
+    protos = F.normalize(sums, dim=-1, eps=1e-12)
+    zero = _zero(f)
+    if cfg.use_leaf and M >= 2:
+        leaf = F.cross_entropy(fn @ protos.T / temperature, inverse)
+    else:
+        leaf = zero
+    roots = forest.leaf_roots.to(leaves.device)[leaves]
+    uroots, rinv = torch.unique(roots, return_inverse=True)
+    R = int(uroots.numel())
+    if cfg.use_root and R >= 2:
+        if cfg.root_centroid == "rays":
+            rsum = fn.new_zeros(R, fn.shape[1]).index_add_(0, rinv[inverse], fn)
+        else:
+            rsum = fn.new_zeros(R, fn.shape[1]).index_add_(0, rinv, protos)
+        q = F.normalize(rsum, dim=-1, eps=1e-12)
+        root = F.cross_entropy(protos @ q.T / temperature, rinv)
+    else:
+        root = zero
+    if cfg.use_compact:
+        chord = (fn - protos.detach()[inverse]).square().sum(-1).clamp_min(lorentz.NORM_SQ_FLOOR).sqrt()
+        comp = F.relu(chord - cfg.euclidean_margin).square().mean()
+    else:
+        comp = zero
+    total = cfg.hierarchy_weight * (
+        cfg.leaf_weight * leaf + cfg.root_weight * root + cfg.compact_weight * comp
+    )
+    parts = _parts(f, leaf=leaf, root=root, compact=comp, total=total, n_leaves=M, n_roots=R)
+    return total, parts
