@@ -54,8 +54,9 @@ class _Leaf:
         self.done = False  # too small to split again
 
 
-def _hdbscan_labels(x: np.ndarray, leaf: _Leaf, eps: float, min_cluster_size: int, min_samples: int):
-    """HDBSCAN labels of the leaf's sample at ``eps`` (-1 noise), re-using the leaf's tree.
+def _hdbscan_labels(x, leaf: _Leaf, eps: float, min_cluster_size: int, min_samples: int):
+    """HDBSCAN labels of the leaf's sample ``x`` at ``eps`` (-1 noise), re-using the leaf's tree.
+    ``x`` is the sample [S, D] or a function returning it (called only when a tree must be built).
 
     The condensed tree and its stabilities depend on min_cluster_size only, so they are computed once
     per leaf; each epsilon then only runs the cluster selection (``get_clusters``), as
@@ -77,6 +78,8 @@ def _hdbscan_labels(x: np.ndarray, leaf: _Leaf, eps: float, min_cluster_size: in
             )[0]
         except (ImportError, TypeError):  # pragma: no cover - another hdbscan version: refit
             leaf.tree = None
+    if callable(x):
+        x = x()
     algorithm = "generic" if x.shape[0] <= 8000 else "best"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # hdbscan/sklearn version chatter
@@ -158,16 +161,20 @@ def recursive_hdbscan(
                 leaf.done = True
                 next_leaves.append(leaf)
                 continue
-            xs = x_all[leaf.idx[leaf.sample]].astype(np.float64)
-            if xs.shape[0] <= min_samples:
+            if leaf.sample.size <= min_samples:
                 leaf.done = True
                 next_leaves.append(leaf)
                 continue
-            labels = _hdbscan_labels(xs, leaf, eps, min_size, min_samples)
+
+            def sample_features(leaf=leaf):
+                return x_all[leaf.idx[leaf.sample]].astype(np.float64)
+
+            labels = _hdbscan_labels(sample_features, leaf, eps, min_size, min_samples)
             ids = np.unique(labels[labels >= 0])
             if ids.size < 2:
                 next_leaves.append(leaf)
                 continue
+            xs = sample_features()
             centroids = np.stack([xs[labels == k].mean(axis=0) for k in ids])
             # every pixel of the leaf gets the nearest centroid; clustered sample points keep their label
             full = _nearest_centroid(x_all, leaf.idx, centroids)
