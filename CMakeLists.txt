@@ -9,7 +9,10 @@ find_package(Python REQUIRED COMPONENTS Interpreter Development.Module)
 find_package(pybind11 CONFIG REQUIRED)
 find_package(OpenMP)
 
-pybind11_add_module(_core MODULE h2g_points/render/csrc/bindings.cpp h2g_points/render/csrc/rasterize.cpp)
+pybind11_add_module(_core MODULE
+  h2g_points/render/csrc/bindings.cpp
+  h2g_points/render/csrc/project.cpp
+  h2g_points/render/csrc/rasterize.cpp)
 target_include_directories(_core PRIVATE h2g_points/render/csrc)
 if(OpenMP_CXX_FOUND)
   target_link_libraries(_core PRIVATE OpenMP::OpenMP_CXX)

@@ -1,13 +1,785 @@
-// C++ rasterisation core. The kernels are added by the rasteriser issue (#3);
-// this translation unit exists so that the package build is wired from the start.
+// Tile binning, front-to-back compositing (forward) and back-to-front gradients (backward).
+// Mirrors bin_tiles() and rasterize() in h2g_points/render/_torch_impl.py.
+//
+// Work is split by 16x16 tiles (OpenMP dynamic schedule). A tile gathers its splats (depth order) into
+// a small array; each row of the tile is then processed in SIMD groups of L pixels (16 floats or 8
+// doubles) that walk the list together, skipping splats whose ellipse cannot reach the row. The forward
+// stores the final transmittance and the number of list entries up to the last contributor; the
+// backward walks the same list back to front from there, recomputing alpha and recovering T by
+// division (as gsplat does). Gradients go to per-thread buffers summed at the end (no atomics).
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+#include <limits>
+#include <type_traits>
+
+#if defined(__AVX512F__) || defined(__AVX2__)
+#include <immintrin.h>
+#endif
+
 #include "rasterize.h"
 
-namespace h2g {
-int num_threads() {
-#ifdef H2G_HAVE_OPENMP
-    return omp_get_max_threads();
+#ifdef H2G_COUNTERS
+long long h2g_counters[8];
+#define H2G_COUNT(i) (++h2g_counters[i])
 #else
-    return 1;
+#define H2G_COUNT(i) ((void)0)
+#endif
+
+namespace h2g {
+
+namespace {
+
+inline int thread_id() {
+#ifdef H2G_HAVE_OPENMP
+    return omp_get_thread_num();
+#else
+    return 0;
 #endif
 }
+
+// ---------------------------------------------------------------------------------------- sorting
+// Stable LSD radix sort of splat ids by depth (> 0, so the IEEE bit pattern orders like the value);
+// stability keeps equal depths in ascending id order, as the torch reference's stable sort does.
+template <typename T>
+void sort_by_depth(std::vector<int32_t>& ids, const T* depth) {
+    using K = std::conditional_t<sizeof(T) == 4, uint32_t, uint64_t>;
+    const size_t n = ids.size();
+    if (n < 2) return;
+    std::vector<K> key(n), key2(n);
+    std::vector<int32_t> tmp(n);
+    for (size_t i = 0; i < n; ++i) std::memcpy(&key[i], &depth[ids[i]], sizeof(T));
+    for (unsigned shift = 0; shift < 8 * sizeof(K); shift += 8) {
+        size_t hist[257] = {0};
+        for (size_t i = 0; i < n; ++i) ++hist[((key[i] >> shift) & 0xff) + 1];
+        bool trivial = false;
+        for (int b = 1; b <= 256; ++b)
+            if (hist[b] == n) trivial = true;
+        if (trivial) continue;
+        for (int b = 0; b < 256; ++b) hist[b + 1] += hist[b];
+        for (size_t i = 0; i < n; ++i) {
+            const size_t d = hist[(key[i] >> shift) & 0xff]++;
+            tmp[d] = ids[i];
+            key2[d] = key[i];
+        }
+        ids.swap(tmp);
+        key.swap(key2);
+    }
+}
+
+// ------------------------------------------------------------------------------------------ SIMD
+// A SIMD group is L consecutive pixels of a tile row held in one 64-byte vector (16 floats or 8
+// doubles), written with GCC/Clang vector extensions so that the compiler emits AVX-512, AVX2 or SSE.
+template <typename T>
+struct Simd;
+template <>
+struct Simd<float> {
+    typedef float V __attribute__((vector_size(64)));
+    typedef int32_t M __attribute__((vector_size(64)));
+    typedef float H __attribute__((vector_size(32)));
+    static constexpr int L = 16;
+};
+template <>
+struct Simd<double> {
+    typedef double V __attribute__((vector_size(64)));
+    typedef int64_t M __attribute__((vector_size(64)));
+    typedef double H __attribute__((vector_size(32)));
+    static constexpr int L = 8;
+};
+
+template <typename M>
+inline bool any(const M& m) {
+#if defined(__AVX512F__)
+    __m512i x;
+    std::memcpy(&x, &m, 64);
+    return _mm512_test_epi32_mask(x, x) != 0;
+#elif defined(__AVX2__)
+    __m256i a, b;
+    std::memcpy(&a, &m, 32);
+    std::memcpy(&b, reinterpret_cast<const char*>(&m) + 32, 32);
+    const __m256i o = _mm256_or_si256(a, b);
+    return !_mm256_testz_si256(o, o);
+#else
+    uint64_t u[sizeof(M) / 8];
+    std::memcpy(u, &m, sizeof(M));
+    uint64_t o = 0;
+    for (unsigned k = 0; k < sizeof(M) / 8; ++k) o |= u[k];
+    return o != 0;
+#endif
+}
+
+template <typename M>
+inline bool all(const M& m) {  // every lane true (-1)
+    return !any(~m);
+}
+
+template <typename T>
+inline T hsum(const typename Simd<T>::V& v) {
+    using H = typename Simd<T>::H;
+    H lo, hi;
+    std::memcpy(&lo, &v, sizeof(H));
+    std::memcpy(&hi, reinterpret_cast<const char*>(&v) + sizeof(H), sizeof(H));
+    const H s = lo + hi;
+    T o[sizeof(H) / sizeof(T)];
+    std::memcpy(o, &s, sizeof(H));
+    if constexpr (sizeof(T) == 4) {
+        return ((o[0] + o[4]) + (o[1] + o[5])) + ((o[2] + o[6]) + (o[3] + o[7]));
+    } else {
+        return (o[0] + o[2]) + (o[1] + o[3]);
+    }
+}
+
+template <typename T>
+inline typename Simd<T>::V vload(const T* p) {  // unaligned
+    typename Simd<T>::V v;
+    std::memcpy(&v, p, sizeof(v));
+    return v;
+}
+
+template <typename T>
+inline void vstore(T* p, const typename Simd<T>::V& v) {
+    std::memcpy(p, &v, sizeof(v));
+}
+
+// exp(x) for x in [-8, 0.5] (callers clamp): Cody-Waite reduction, then a polynomial; about 1.5 ulp
+// in float (the Cephes expf polynomial) and 1e-16 relative in double (Taylor to degree 13).
+inline Simd<float>::V vexp(Simd<float>::V x) {
+    using V = Simd<float>::V;
+    using M = Simd<float>::M;
+    const float magic = 12582912.0f;  // 1.5 * 2^23: adding it rounds to an integer
+    const V t = x * 1.44269504088896341f + magic;
+    const V n = t - magic;
+    const V r = x - n * 0.693359375f - n * -2.12194440e-4f;
+    V p = r * 1.9875691500e-4f + 1.3981999507e-3f;
+    p = p * r + 8.3334519073e-3f;
+    p = p * r + 4.1665795894e-2f;
+    p = p * r + 1.6666665459e-1f;
+    p = p * r + 5.0000001201e-1f;
+    const V y = p * r * r + r + 1.0f;
+    const V mg = t * 0.0f + magic;
+    const M e = ((M)t - (M)mg + 127) << 23;
+    return y * (V)e;
+}
+
+inline Simd<double>::V vexp(Simd<double>::V x) {
+    using V = Simd<double>::V;
+    using M = Simd<double>::M;
+    const double magic = 6755399441055744.0;  // 1.5 * 2^52
+    const V t = x * 1.4426950408889634074 + magic;
+    const V n = t - magic;
+    const V r = x - n * 6.93145751953125e-1 - n * 1.42860682030941723212e-6;
+    V p = r * (1.0 / 6227020800.0) + (1.0 / 479001600.0);
+    p = p * r + (1.0 / 39916800.0);
+    p = p * r + (1.0 / 3628800.0);
+    p = p * r + (1.0 / 362880.0);
+    p = p * r + (1.0 / 40320.0);
+    p = p * r + (1.0 / 5040.0);
+    p = p * r + (1.0 / 720.0);
+    p = p * r + (1.0 / 120.0);
+    p = p * r + (1.0 / 24.0);
+    p = p * r + (1.0 / 6.0);
+    p = p * r + 0.5;
+    const V y = p * r * r + r + 1.0;
+    const V mg = t * 0.0 + magic;
+    const M e = ((M)t - (M)mg + 1023) << 52;
+    return y * (V)e;
+}
+
+template <typename T>
+inline typename Simd<T>::V lane_offsets() {
+    typename Simd<T>::V v;
+    for (int l = 0; l < Simd<T>::L; ++l) v[l] = T(l);
+    return v;
+}
+
+// ---------------------------------------------------------------------------------------- tiles
+template <typename T>
+struct Packed {  // one splat as the compositing loops read it
+    T x, y;      // mean2d
+    T a, b, c;   // conic
+    T op;        // opacity
+    T z;         // depth
+    T thr;       // sigma above which alpha < ALPHA_MIN for sure (skips exp)
+    T half_h;    // rows farther than this from y cannot reach sigma <= thr
+};
+
+// Every splat's packed record (computed once per call, gathered per tile).
+template <typename T>
+std::vector<Packed<T>> pack_all(const RasterIn<T>& in, int threads) {
+    std::vector<Packed<T>> out(size_t(in.n));
+#pragma omp parallel for schedule(static) num_threads(threads)
+    for (int64_t g = 0; g < in.n; ++g) {
+        Packed<T>& s = out[g];
+        s.x = in.mean2d[2 * g], s.y = in.mean2d[2 * g + 1];
+        s.a = in.conic[3 * g], s.b = in.conic[3 * g + 1], s.c = in.conic[3 * g + 2];
+        s.op = in.opacity[g];
+        s.z = in.depth[g];
+        // alpha = op exp(-sigma) < ALPHA_MIN  <=>  sigma > log(op / ALPHA_MIN); the 1e-4 margin keeps
+        // the shortcut conservative against rounding (borderline cases fall through to the exact test)
+        if (s.op > 0) {
+            s.thr = std::log(s.op / T(ALPHA_MIN)) + T(1e-4);
+            // on a row at offset dy the smallest sigma is 0.5 q dy^2 with q = c - b^2 / a (> 0)
+            const T q = s.c - s.b * s.b / s.a;
+            const T lim = s.thr + T(1e-3) + T(1e-4) * std::abs(s.thr);
+            s.half_h = lim < 0 ? T(-1) : (q > 0 ? std::sqrt(2 * lim / q) : std::numeric_limits<T>::infinity());
+        } else {
+            s.thr = -std::numeric_limits<T>::infinity();
+            s.half_h = T(-1);
+        }
+    }
+    return out;
+}
+
+// A tile's splats in depth order, and for each of its rows the list of those that can reach it.
+template <typename T>
+struct TileLists {
+    std::vector<Packed<T>> sp;
+    std::vector<int32_t> sid;
+    int row_off[TILE + 1];
+    std::vector<int32_t> row_idx;
+    std::vector<int8_t> r0, r1;
+
+    void gather(const RasterIn<T>& in, const std::vector<Packed<T>>& packed, int tile, int ty) {
+        const int64_t b = in.offsets[tile], m = in.offsets[tile + 1] - b;
+        sp.resize(size_t(m));
+        sid.resize(size_t(m));
+        r0.resize(size_t(m));
+        r1.resize(size_t(m));
+        int diff[TILE + 1] = {0};
+        const T top = T(ty * TILE) + T(0.5);  // centre of the tile's first row
+        for (int64_t j = 0; j < m; ++j) {
+            const int32_t g = in.ids[b + j];
+            const Packed<T>& s = packed[g];
+            sp[j] = s;
+            sid[j] = g;
+            // rows iy with |s.y - (top + iy)| <= half_h (an empty range when e < a)
+            const T lo = std::ceil(s.y - s.half_h - top), hi = std::floor(s.y + s.half_h - top);
+            const int a = lo > T(0) ? (lo < T(TILE) ? int(lo) : TILE) : 0;
+            const int e = hi < T(TILE - 1) ? (hi >= T(0) ? int(hi) : -1) : TILE - 1;
+            r0[j] = int8_t(a);
+            r1[j] = int8_t(e);
+            if (e >= a) {
+                ++diff[a];
+                --diff[e + 1];
+            }
+        }
+        row_off[0] = 0;
+        int run = 0;
+        for (int r = 0; r < TILE; ++r) {
+            run += diff[r];
+            row_off[r + 1] = row_off[r] + run;
+        }
+        row_idx.resize(size_t(row_off[TILE]) + 1);  // + 1: the branch-free fill writes one past
+        for (int r = 0; r < TILE; ++r) {
+            int32_t* out = row_idx.data() + row_off[r];
+            int q = 0;
+            for (int64_t j = 0; j < m; ++j) {
+                out[q] = int32_t(j);
+                q += (r0[j] <= r) & (r <= r1[j]);
+            }
+        }
+    }
+};
+
+template <typename T>
+inline void topk_insert(T* tw, int32_t* ti, int& cnt, int k, T w, int32_t id) {
+    int pos;
+    if (cnt == k) {
+        if (!(w > tw[k - 1])) return;
+        pos = k - 1;
+    } else {
+        pos = cnt++;
+    }
+    while (pos > 0 && tw[pos - 1] < w) {
+        tw[pos] = tw[pos - 1];
+        ti[pos] = ti[pos - 1];
+        --pos;
+    }
+    tw[pos] = w;
+    ti[pos] = id;
+}
+
+// out[0..C) = sum_k w[k][lane] * values[id[k]][0..C) for 4 lanes at once (independent FMA chains).
+// NC = C / VL when known at compile time (0: any C).
+template <typename T, int NC>
+inline void gather_axpy4(int nev, const typename Simd<T>::V* __restrict ew, const int32_t* __restrict eid,
+                         int lane0, int nl, const T* __restrict values, int C, T* const out[4]) {
+    using V = typename Simd<T>::V;
+    constexpr int VL = Simd<T>::L;
+    int c0 = 0;
+    if constexpr (NC > 0) {
+        static_assert(NC <= 4, "at most 4 chunks in registers");
+        V acc[4][NC];
+        for (int l = 0; l < 4; ++l)
+            for (int u = 0; u < NC; ++u) acc[l][u] = V{};
+        for (int k = 0; k < nev; ++k) {
+            const T* v = values + int64_t(eid[k]) * C;
+            V vv[NC];
+            for (int u = 0; u < NC; ++u) vv[u] = vload(v + u * VL);
+            for (int l = 0; l < 4; ++l) {
+                const T w = ew[k][lane0 + l];
+                for (int u = 0; u < NC; ++u) acc[l][u] += w * vv[u];
+            }
+        }
+        for (int l = 0; l < nl; ++l)
+            for (int u = 0; u < NC; ++u) vstore(out[l] + u * VL, acc[l][u]);
+        c0 = NC * VL;
+    } else {
+        for (; c0 + VL <= C; c0 += VL) {
+            V acc[4] = {V{}, V{}, V{}, V{}};
+            for (int k = 0; k < nev; ++k) {
+                const V vv = vload(values + int64_t(eid[k]) * C + c0);
+                for (int l = 0; l < 4; ++l) acc[l] += ew[k][lane0 + l] * vv;
+            }
+            for (int l = 0; l < nl; ++l) vstore(out[l] + c0, acc[l]);
+        }
+    }
+    if (c0 < C) {  // remainder channels, scalar
+        for (int l = 0; l < nl; ++l)
+            for (int c = c0; c < C; ++c) out[l][c] = 0;
+        for (int k = 0; k < nev; ++k) {
+            const T* v = values + int64_t(eid[k]) * C;
+            for (int l = 0; l < nl; ++l) {
+                const T w = ew[k][lane0 + l];
+                for (int c = c0; c < C; ++c) out[l][c] += w * v[c];
+            }
+        }
+    }
+}
+
+// --------------------------------------------------------------------------------------- forward
+// CC: channels known at compile time (0: any). Small C accumulates channel-major in registers while
+// scanning; larger C records the (splat, weights) events of the group and then sums them pixel by pixel.
+template <typename T, int CC>
+void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t* n_contrib, int top_k,
+              int64_t* top_ids, T* top_w, int threads) {
+    using S = Simd<T>;
+    using V = typename S::V;
+    using M = typename S::M;
+    using I = typename std::remove_reference<decltype(M{}[0])>::type;
+    constexpr int L = S::L;
+    const int C = CC > 0 ? CC : in.channels;
+    const bool deferred = CC > 0 ? CC >= 16 : C >= 16;
+    constexpr int NC = (CC >= 16 && CC % L == 0 && CC / L <= 4) ? CC / L : 0;
+    const int W = in.width, H = in.height;
+    const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
+    const int n_tiles = tiles_x * tiles_y;
+    const T* __restrict values = in.values;
+    const std::vector<Packed<T>> packed = pack_all(in, threads);
+    const V lanes = lane_offsets<T>();
+#pragma omp parallel num_threads(threads)
+    {
+        TileLists<T> tl;
+        std::vector<V> dyn_acc(CC > 0 || deferred ? 0 : C);
+        std::vector<V> ev_w;
+        std::vector<int32_t> ev_id;
+        std::vector<T> tvals;  // the tile's value rows, in list order
+        const int kk = std::max(top_k, 1);
+        std::vector<T> tw(size_t(L) * kk);
+        std::vector<int32_t> ti(size_t(L) * kk);
+#pragma omp for schedule(dynamic, 1)
+        for (int tile = 0; tile < n_tiles; ++tile) {
+            const int ty = tile / tiles_x, tx = tile % tiles_x;
+            tl.gather(in, packed, tile, ty);
+            const Packed<T>* __restrict s = tl.sp.data();
+            const int32_t* __restrict sid = tl.sid.data();
+            if (deferred) {
+                ev_w.resize(tl.sp.size());
+                ev_id.resize(tl.sp.size());
+                tvals.resize(tl.sp.size() * size_t(C));
+                for (size_t j = 0; j < tl.sp.size(); ++j)
+                    std::memcpy(&tvals[j * C], values + int64_t(sid[j]) * C, sizeof(T) * C);
+            }
+            for (int iy = 0; iy < TILE; ++iy) {
+                const int py = ty * TILE + iy;
+                if (py >= H) break;
+                const T fy = T(py) + T(0.5);
+                const int32_t* rows = tl.row_idx.data() + tl.row_off[iy];
+                const int nrow = tl.row_off[iy + 1] - tl.row_off[iy];
+                for (int x0 = tx * TILE; x0 < std::min(W, (tx + 1) * TILE); x0 += L) {
+                    const V fx = lanes + (T(x0) + T(0.5));
+                    M done = (lanes + T(x0)) >= T(W);  // lanes beyond the image never take part
+                    V fixed_acc[CC > 0 && CC < 16 ? CC : 1];
+                    V* __restrict acc = CC > 0 ? fixed_acc : dyn_acc.data();
+                    if (!deferred)
+                        for (int c = 0; c < C; ++c) acc[c] = V{};
+                    V tr = V{} + T(1), dacc = V{};
+                    M last = M{};
+                    int cnt[L] = {0};
+                    int nev = 0;
+                    for (int k = 0; k < nrow; ++k) {
+                        const int j = rows[k];
+                        const T dy = s[j].y - fy;
+                        const V dx = s[j].x - fx;
+                        const V sigma = T(0.5) * (s[j].a * dx * dx + s[j].c * dy * dy) + s[j].b * dx * dy;
+                        M ok = (sigma >= T(0)) & (sigma <= s[j].thr) & ~done;
+                        const V sg = sigma < T(8) ? sigma : V{} + T(8);
+                        const V raw = s[j].op * vexp(-sg);
+                        const V alpha = raw < T(ALPHA_MAX) ? raw : V{} + T(ALPHA_MAX);
+                        ok &= alpha >= T(ALPHA_MIN);
+                        const V next = tr * (T(1) - alpha);
+                        const M term = ok & (next <= T(T_MIN));
+                        ok &= ~term;
+                        if (any(ok)) {
+                            H2G_COUNT(2);
+                            const V w = ok ? alpha * tr : V{};
+                            tr = ok ? next : tr;
+                            last = ok ? M{} + I(j + 1) : last;
+                            dacc += w * s[j].z;
+                            if (deferred) {
+                                ev_w[nev] = w;
+                                ev_id[nev] = j;
+                                ++nev;
+                            } else {
+                                const T* __restrict v = values + int64_t(sid[j]) * C;
+                                for (int c = 0; c < C; ++c) acc[c] += w * v[c];
+                            }
+                            if (top_k) {
+                                for (int l = 0; l < L; ++l)
+                                    if (ok[l]) topk_insert(&tw[l * kk], &ti[l * kk], cnt[l], top_k, w[l], sid[j]);
+                            }
+                        }
+                        if (any(term)) {
+                            done |= term;
+                            if (all(done)) break;
+                        }
+                    }
+                    const int nl = std::min(L, W - x0);
+                    const int64_t pix0 = int64_t(py) * W + x0;
+                    if (deferred) {
+                        for (int l0 = 0; l0 < nl; l0 += 4) {
+                            T* outs[4];
+                            for (int l = 0; l < 4; ++l) outs[l] = color + (pix0 + std::min(l0 + l, nl - 1)) * C;
+                            gather_axpy4<T, NC>(nev, ev_w.data(), ev_id.data(), l0, std::min(4, nl - l0), tvals.data(), C,
+                                                outs);
+                        }
+                    } else {
+                        for (int l = 0; l < nl; ++l) {
+                            T* out = color + (pix0 + l) * C;
+                            for (int c = 0; c < C; ++c) out[c] = acc[c][l];
+                        }
+                    }
+                    for (int l = 0; l < nl; ++l) {
+                        const int64_t pix = pix0 + l;
+                        t_final[pix] = tr[l];
+                        depth_sum[pix] = dacc[l];
+                        n_contrib[pix] = int32_t(last[l]);
+                        if (top_k) {
+                            int64_t* oi = top_ids + pix * top_k;
+                            T* ow = top_w + pix * top_k;
+                            for (int k = 0; k < cnt[l]; ++k) oi[k] = ti[l * kk + k], ow[k] = tw[l * kk + k];
+                            for (int k = cnt[l]; k < top_k; ++k) oi[k] = -1, ow[k] = 0;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+// -------------------------------------------------------------------------------------- backward
+constexpr int GEO = 8;   // per-splat gradient slots: mean2d x, y, conic a, b, c, opacity, depth
+constexpr int TGEO = 7;  // per-tile lane-vector accumulators reduced into the GEO slots
+
+// CC: channels known at compile time (0: any). The geometric gradients (and v_values for C <= 8) are
+// accumulated per tile-list entry as lane vectors and reduced once per tile, not once per row.
+template <typename T, int CC>
+void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib, const T* v_color,
+              const T* v_t_final, const T* v_depth_sum, T* v_mean2d, T* v_conic, T* v_opacity, T* v_values,
+              T* v_depth, int threads) {
+    using S = Simd<T>;
+    using V = typename S::V;
+    using M = typename S::M;
+    using I = typename std::remove_reference<decltype(M{}[0])>::type;
+    constexpr int L = S::L;
+    const int C = CC > 0 ? CC : in.channels;
+    const bool small_c = C <= 8;  // v_values as lane vectors per tile entry
+    const int W = in.width, H = in.height;
+    const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
+    const int n_tiles = tiles_x * tiles_y;
+    const int64_t n = in.n;
+    const T* __restrict values = in.values;
+    threads = std::max(1, std::min(threads, n_tiles));
+    const std::vector<Packed<T>> packed = pack_all(in, threads);
+    const V lanes = lane_offsets<T>();
+    std::vector<std::vector<T>> geo_bufs, val_bufs;
+    int team = 1;
+#pragma omp parallel num_threads(threads)
+    {
+#pragma omp single
+        {
+#ifdef H2G_HAVE_OPENMP
+            team = omp_get_num_threads();
+#endif
+            geo_bufs.resize(team);
+            val_bufs.resize(team);
+        }  // implicit barrier
+        const int tid = thread_id();
+        geo_bufs[tid].assign(size_t(n) * GEO, T(0));
+        if (tid > 0) val_bufs[tid].assign(size_t(n) * C, T(0));
+        if (tid == 0) std::fill(v_values, v_values + n * C, T(0));
+#pragma omp barrier
+        T* __restrict geo = geo_bufs[tid].data();
+        T* __restrict gval = tid > 0 ? val_bufs[tid].data() : v_values;
+        TileLists<T> tl;
+        std::vector<V> tacc;                  // [M][TGEO (+ C if small_c)] lane-vector accumulators
+        std::vector<uint8_t> touched;         // [M]
+        std::vector<V> dcv(C);                // v_color of the group, channel-major
+        std::vector<T> dcrow(size_t(L) * C);  // v_color of the group, pixel-major (0 beyond the image)
+        std::vector<T> dyn_gv(C);
+        const int stride = TGEO + (small_c ? C : 0);
+#pragma omp for schedule(dynamic, 1)
+        for (int tile = 0; tile < n_tiles; ++tile) {
+            const int ty = tile / tiles_x, tx = tile % tiles_x;
+            bool gathered = false;
+            for (int iy = 0; iy < TILE; ++iy) {
+                const int py = ty * TILE + iy;
+                if (py >= H) break;
+                const T fy = T(py) + T(0.5);
+                for (int x0 = tx * TILE; x0 < std::min(W, (tx + 1) * TILE); x0 += L) {
+                    const int nl = std::min(L, W - x0);
+                    const int64_t pix0 = int64_t(py) * W + x0;
+                    V tfin = V{} + T(1), dT = V{}, dD = V{};
+                    M last = M{};
+                    int jmax = 0;
+                    for (int l = 0; l < nl; ++l) {
+                        tfin[l] = t_final[pix0 + l];
+                        dT[l] = v_t_final[pix0 + l];
+                        dD[l] = v_depth_sum[pix0 + l];
+                        last[l] = I(n_contrib[pix0 + l]);
+                        jmax = std::max(jmax, n_contrib[pix0 + l]);
+                    }
+                    if (jmax == 0) continue;
+                    if (!gathered) {
+                        tl.gather(in, packed, tile, ty);
+                        if (tacc.size() < tl.sp.size() * stride) tacc.resize(tl.sp.size() * stride);
+                        touched.assign(tl.sp.size(), 0);
+                        gathered = true;
+                    }
+                    const Packed<T>* __restrict s = tl.sp.data();
+                    const T* __restrict drow = v_color + pix0 * C;  // the group's v_color rows
+                    if (nl < L) {  // partial group at the image border: zero-padded copy
+                        std::memcpy(dcrow.data(), drow, sizeof(T) * size_t(nl) * C);
+                        std::fill(dcrow.begin() + size_t(nl) * C, dcrow.end(), T(0));
+                        drow = dcrow.data();
+                    }
+                    for (int c = 0; c < C; ++c)
+                        for (int l = 0; l < L; ++l) dcv[c][l] = drow[l * C + c];
+                    const V fx = lanes + (T(x0) + T(0.5));
+                    const V dTt = dT * tfin;
+                    V tr = tfin, grec = V{}, drec = V{};
+                    const int32_t* rows = tl.row_idx.data() + tl.row_off[iy];
+                    int k = tl.row_off[iy + 1] - tl.row_off[iy] - 1;
+                    while (k >= 0 && rows[k] >= jmax) --k;
+                    for (; k >= 0; --k) {
+                        const int j = rows[k];
+                        const T dy = s[j].y - fy;
+                        const V dx = s[j].x - fx;
+                        const V sigma = T(0.5) * (s[j].a * dx * dx + s[j].c * dy * dy) + s[j].b * dx * dy;
+                        M ok = (sigma >= T(0)) & (sigma <= s[j].thr) & (M{} + I(j) < last);
+                        if (!any(ok)) continue;
+                        const V sg = sigma < T(8) ? sigma : V{} + T(8);
+                        const V ex = vexp(-sg);
+                        const V raw = s[j].op * ex;
+                        const V alpha = raw < T(ALPHA_MAX) ? raw : V{} + T(ALPHA_MAX);
+                        ok &= alpha >= T(ALPHA_MIN);
+                        if (!any(ok)) continue;
+                        const V ra = T(1) / (T(1) - alpha);
+                        const V tb = tr * ra;  // transmittance in front of splat j
+                        const V w = ok ? alpha * tb : V{};
+                        const T* __restrict v = values + int64_t(tl.sid[j]) * C;
+                        V* __restrict ta = &tacc[size_t(j) * stride];
+                        if (!touched[j]) {  // zeroed on first use
+                            for (int q = 0; q < stride; ++q) ta[q] = V{};
+                            touched[j] = 1;
+                        }
+                        // g = <v_color, values_j> per pixel (four partial sums against the FMA latency)
+                        V g0 = V{}, g1 = V{}, g2 = V{}, g3 = V{};
+                        int c = 0;
+                        for (; c + 4 <= C; c += 4) {
+                            g0 += dcv[c] * v[c];
+                            g1 += dcv[c + 1] * v[c + 1];
+                            g2 += dcv[c + 2] * v[c + 2];
+                            g3 += dcv[c + 3] * v[c + 3];
+                        }
+                        for (; c < C; ++c) g0 += dcv[c] * v[c];
+                        const V g = (g0 + g1) + (g2 + g3);
+                        // v_values_j += sum over the group's pixels of w v_color
+                        if (small_c) {
+                            for (int q = 0; q < C; ++q) ta[TGEO + q] += w * dcv[q];
+                        } else {
+                            T* __restrict out = gval + int64_t(tl.sid[j]) * C;
+                            if constexpr (CC > 0 && CC % L == 0) {  // whole vectors, two chains of lanes
+                                constexpr int NV = CC > 0 ? CC / L : 1;
+                                V ga[NV], gb[NV];
+                                for (int q = 0; q < NV; ++q) ga[q] = gb[q] = V{};
+                                for (int l = 0; l < L; l += 2) {
+                                    const T wa = w[l], wb = w[l + 1];
+                                    for (int q = 0; q < NV; ++q) {
+                                        ga[q] += wa * vload(drow + l * C + q * L);
+                                        gb[q] += wb * vload(drow + (l + 1) * C + q * L);
+                                    }
+                                }
+                                for (int q = 0; q < NV; ++q) vstore(out + q * L, vload(out + q * L) + ga[q] + gb[q]);
+                            } else {
+                                T* __restrict ga = dyn_gv.data();
+                                for (int q = 0; q < C; ++q) ga[q] = 0;
+                                for (int l = 0; l < L; ++l) {
+                                    const T wl = w[l];
+                                    const T* __restrict d = drow + l * C;
+                                    for (int q = 0; q < C; ++q) ga[q] += wl * d[q];
+                                }
+                                for (int q = 0; q < C; ++q) out[q] += ga[q];
+                            }
+                        }
+                        const T z = s[j].z;
+                        const V v_alpha = tb * (g - grec) + tb * dD * (z - drec) - dTt * ra;
+                        grec = ok ? alpha * g + (T(1) - alpha) * grec : grec;
+                        drec = ok ? alpha * z + (T(1) - alpha) * drec : drec;
+                        tr = ok ? tb : tr;
+                        const M unclamped = ok & (raw <= T(ALPHA_MAX));  // the clamp passes no gradient
+                        const V vo = unclamped ? v_alpha * ex : V{};
+                        const V vs = unclamped ? -v_alpha * alpha : V{};  // d alpha / d sigma = -alpha
+                        const V vsx = vs * dx;
+                        ta[0] += s[j].a * vsx + (s[j].b * dy) * vs;  // v_mean2d x
+                        ta[1] += s[j].b * vsx + (s[j].c * dy) * vs;  // v_mean2d y
+                        ta[2] += vsx * dx;                           // 2 v_conic a
+                        ta[3] += vsx * dy;                           // v_conic b
+                        ta[4] += vs * (dy * dy);                     // 2 v_conic c
+                        ta[5] += vo;                                 // v_opacity
+                        ta[6] += w * dD;                             // v_depth
+                    }
+                }
+            }
+            if (gathered) {  // reduce the tile's lane vectors into the thread's per-splat buffers
+                const int m = int(tl.sp.size());
+                for (int j = 0; j < m; ++j) {
+                    if (!touched[j]) continue;
+                    const V* ta = &tacc[size_t(j) * stride];
+                    T* gg = geo + int64_t(tl.sid[j]) * GEO;
+                    gg[0] += hsum<T>(ta[0]);
+                    gg[1] += hsum<T>(ta[1]);
+                    gg[2] += T(0.5) * hsum<T>(ta[2]);
+                    gg[3] += hsum<T>(ta[3]);
+                    gg[4] += T(0.5) * hsum<T>(ta[4]);
+                    gg[5] += hsum<T>(ta[5]);
+                    gg[6] += hsum<T>(ta[6]);
+                    if (small_c) {
+                        T* out = gval + int64_t(tl.sid[j]) * C;
+                        for (int q = 0; q < C; ++q) out[q] += hsum<T>(ta[TGEO + q]);
+                    }
+                }
+            }
+        }
+        // reduce the per-thread buffers
+#pragma omp for schedule(static)
+        for (int64_t i = 0; i < n; ++i) {
+            T acc[GEO] = {0};
+            for (int t = 0; t < team; ++t) {
+                const T* g = geo_bufs[t].data() + i * GEO;
+                for (int q = 0; q < GEO; ++q) acc[q] += g[q];
+            }
+            v_mean2d[2 * i] = acc[0], v_mean2d[2 * i + 1] = acc[1];
+            v_conic[3 * i] = acc[2], v_conic[3 * i + 1] = acc[3], v_conic[3 * i + 2] = acc[4];
+            v_opacity[i] = acc[5];
+            v_depth[i] = acc[6];
+            T* out = v_values + i * C;
+            for (int t = 1; t < team; ++t) {
+                const T* g = val_bufs[t].data() + i * C;
+                for (int q = 0; q < C; ++q) out[q] += g[q];
+            }
+        }
+    }
+}
+
+}  // namespace
+
+// ------------------------------------------------------------------------------------ public API
+template <typename T>
+void bin_tiles(int64_t n, const T* depth, const int32_t* rect, int tiles_x, int tiles_y, int threads,
+               std::vector<int64_t>& offsets, std::vector<int32_t>& ids) {
+    const int n_tiles = tiles_x * tiles_y;
+    std::vector<int32_t> vis;
+    vis.reserve(size_t(n));
+    for (int64_t i = 0; i < n; ++i) {
+        const int32_t* r = rect + 4 * i;
+        if (r[2] > r[0] && r[3] > r[1]) vis.push_back(int32_t(i));
+    }
+    sort_by_depth(vis, depth);
+    // parallel stable counting sort by tile: chunk p of the depth-ordered list goes after chunks < p
+    const int64_t nv = int64_t(vis.size());
+    const int parts = int(std::max<int64_t>(1, std::min<int64_t>(threads, nv / 4096 + 1)));
+    std::vector<std::vector<int64_t>> counts(parts, std::vector<int64_t>(n_tiles, 0));
+#pragma omp parallel for schedule(static, 1) num_threads(parts)
+    for (int p = 0; p < parts; ++p) {
+        int64_t* cnt = counts[p].data();
+        for (int64_t q = nv * p / parts; q < nv * (p + 1) / parts; ++q) {
+            const int32_t* r = rect + 4 * int64_t(vis[q]);
+            for (int y = r[1]; y < r[3]; ++y)
+                for (int x = r[0]; x < r[2]; ++x) ++cnt[y * tiles_x + x];
+        }
+    }
+    offsets.assign(size_t(n_tiles) + 1, 0);
+    for (int t = 0; t < n_tiles; ++t) {
+        int64_t run = offsets[t];
+        for (int p = 0; p < parts; ++p) {
+            const int64_t c = counts[p][t];
+            counts[p][t] = run;  // becomes the write cursor of part p in tile t
+            run += c;
+        }
+        offsets[t + 1] = run;
+    }
+    ids.resize(size_t(offsets[n_tiles]));
+#pragma omp parallel for schedule(static, 1) num_threads(parts)
+    for (int p = 0; p < parts; ++p) {
+        int64_t* cur = counts[p].data();
+        for (int64_t q = nv * p / parts; q < nv * (p + 1) / parts; ++q) {
+            const int32_t* r = rect + 4 * int64_t(vis[q]);
+            for (int y = r[1]; y < r[3]; ++y)
+                for (int x = r[0]; x < r[2]; ++x) ids[cur[y * tiles_x + x]++] = vis[q];
+        }
+    }
+}
+
+#define H2G_CHANNEL_CASES(CALL) \
+    switch (in.channels) {      \
+        case 1: CALL(1); break; \
+        case 2: CALL(2); break; \
+        case 3: CALL(3); break; \
+        case 4: CALL(4); break; \
+        case 8: CALL(8); break; \
+        case 16: CALL(16); break; \
+        case 32: CALL(32); break; \
+        case 64: CALL(64); break; \
+        default: CALL(0); break; \
+    }
+
+template <typename T>
+void rasterize_fwd(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t* n_contrib, int top_k,
+                   int64_t* top_ids, T* top_w, int threads) {
+#define H2G_FWD(CC) fwd_impl<T, CC>(in, color, t_final, depth_sum, n_contrib, top_k, top_ids, top_w, threads)
+    H2G_CHANNEL_CASES(H2G_FWD)
+#undef H2G_FWD
+}
+
+template <typename T>
+void rasterize_bwd(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib, const T* v_color,
+                   const T* v_t_final, const T* v_depth_sum, T* v_mean2d, T* v_conic, T* v_opacity,
+                   T* v_values, T* v_depth, int threads) {
+#define H2G_BWD(CC)                                                                                     \
+    bwd_impl<T, CC>(in, t_final, n_contrib, v_color, v_t_final, v_depth_sum, v_mean2d, v_conic, v_opacity, \
+                    v_values, v_depth, threads)
+    H2G_CHANNEL_CASES(H2G_BWD)
+#undef H2G_BWD
+}
+
+#define H2G_INSTANTIATE(T)                                                                                   \
+    template void bin_tiles<T>(int64_t, const T*, const int32_t*, int, int, int, std::vector<int64_t>&,      \
+                               std::vector<int32_t>&);                                                       \
+    template void rasterize_fwd<T>(const RasterIn<T>&, T*, T*, T*, int32_t*, int, int64_t*, T*, int);       \
+    template void rasterize_bwd<T>(const RasterIn<T>&, const T*, const int32_t*, const T*, const T*, const T*, \
+                                   T*, T*, T*, T*, T*, int);
+H2G_INSTANTIATE(float)
+H2G_INSTANTIATE(double)
+
 }  // namespace h2g
