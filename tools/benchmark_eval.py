@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
@@ -67,6 +68,7 @@ def main() -> int:
         for name in ("coarse", "fine")
     }
 
+    load_start = os.getloadavg()[0]
     comp_times, cand_times, budget_times = [], [], []
     comp = cands = rec = None
     for r in range(args.repeats):
@@ -100,6 +102,7 @@ def main() -> int:
         "native_miou": rec["native"]["miou"],
         "native_r75": rec["native"]["r@0.75"],
         "completeness_view_wise": comp.view_wise_mean,
+        "load_average": [round(load_start, 1), round(os.getloadavg()[0], 1)],
         "machine": machine_line(),
     }
     print(json.dumps(result, indent=2))
@@ -108,7 +111,8 @@ def main() -> int:
             "## Evaluation protocols (planted view)\n\n"
             f"`python tools/benchmark_eval.py --size {args.size} --dim {args.dim} --repeats {args.repeats}`"
             f" - {machine_line()}\n\n"
-            f"Median of {args.repeats} runs on a shared 2-core machine (teammates' jobs disturb single runs).\n\n"
+            f"Median of {args.repeats} runs on a shared 2-core machine (teammates' jobs disturb single runs; "
+            f"1-minute load average {result['load_average'][0]} at the start, {result['load_average'][1]} at the end).\n\n"
             "| step | seconds |\n|---|---|\n"
             f"| 3D Completeness: 3 views x 2 levels x {ec.thresholds} thresholds (with affinity maps) "
             f"| {result['completeness_s']:.2f} |\n"
