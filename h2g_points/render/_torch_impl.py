@@ -165,11 +165,15 @@ def bin_tiles(proj: Projection, cam: Camera) -> tuple[torch.Tensor, torch.Tensor
     return order, offsets
 
 
-def rasterize(means, quats, scales, opacities, values, cam: Camera, top_k: int = 0):
+def rasterize(
+    means, quats, scales, opacities, values, cam: Camera, top_k: int = 0, stats: dict | None = None
+):
     """Reference forward (autograd gives the backward).
 
     Returns ``color [H,W,C], t_final [H,W], depth_sum [H,W], ids [H,W,K] int64, weights [H,W,K]``
-    (``ids``/``weights`` have K = 0 columns when ``top_k == 0``).
+    (``ids``/``weights`` have K = 0 columns when ``top_k == 0``). A ``stats`` dict, when given, receives
+    counts that tests use to check that their scenes exercise the cut-offs: ``clamped`` (contributions
+    with alpha clamped to ALPHA_MAX), ``terminated`` (pixels that stopped early), ``contributions``.
     """
     dtype = means.dtype
     n_ch = values.shape[1]
@@ -208,6 +212,13 @@ def rasterize(means, quats, scales, opacities, values, cam: Camera, top_k: int =
         live = t_after > T_MIN  # non-increasing, so this is "not yet terminated"
         t_before = torch.cat([torch.ones_like(t_after[:, :1]), t_after[:, :-1]], dim=1)
         w = torch.where(live, alpha * t_before, torch.zeros_like(alpha))  # [P, M]
+        if stats is not None:
+            with torch.no_grad():
+                used = live & counted
+                raw = opac[sel] * torch.exp(-sigma)
+                stats["clamped"] = stats.get("clamped", 0) + int((used & (raw > ALPHA_MAX)).sum())
+                stats["terminated"] = stats.get("terminated", 0) + int((~live[:, -1]).sum())
+                stats["contributions"] = stats.get("contributions", 0) + int(used.sum())
         colors.append(w @ vals[sel])
         depth_sums.append(w @ proj.depth[sel])
         t_finals.append(torch.where(live, 1 - alpha, torch.ones_like(alpha)).prod(dim=1))
