@@ -339,6 +339,47 @@ def test_total_combines_the_parts_with_the_weights(forest):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_fused_objective_equals_the_separate_terms(forest, dtype):
+    """hierarchy_loss computes its terms from one shared dot-product matrix; the standalone functions
+    compute each separately (elementwise stable distance, pairwise angles): same values, same
+    gradients."""
+    par, n = toy_parents()
+    c = 0.8
+    u, labels = arranged_features(par, n, 7, 8, seed=4, noise=0.5, dtype=dtype)
+    cfg = LossConfig(max_norm=1.0, compact_margin=0.05, norm_weight=0.3)
+    tol = dict(rtol=1e-4, atol=1e-5) if dtype == torch.float32 else dict(rtol=1e-9, atol=1e-10)
+    ua = u.clone().requires_grad_(True)
+    total, parts = hierarchy_loss(L.project(ua, c), labels, forest, cfg, c, torch.Generator().manual_seed(0))
+    total.backward()
+    ub = u.clone().requires_grad_(True)
+    s = L.project(ub, c)
+    pr = batch_prototypes(s, labels, c)
+    trip = sample_lca_triplets(forest, pr.leaves, cfg.lca_triplets, torch.Generator().manual_seed(0))
+    sep = dict(
+        leaf=leaf_angle_loss(s, pr, c, cfg.tau_leaf),
+        root=root_angle_loss(s, pr, forest, c, cfg.tau_root),
+        compact=compactness_loss(s, pr, c, cfg.compact_margin),
+        lca=lca_order_loss(pr.prototypes, trip, c, cfg.tau_lca),
+        norm=max_norm_loss(s, c, cfg.max_norm),
+    )
+    for k, v in sep.items():
+        assert float(v.detach()) > 0, k
+        torch.testing.assert_close(parts[k], v.detach(), **tol, msg=k)
+    want = (
+        cfg.hierarchy_weight
+        * (
+            cfg.leaf_weight * sep["leaf"]
+            + cfg.root_weight * sep["root"]
+            + cfg.compact_weight * sep["compact"]
+            + cfg.lca_weight * sep["lca"]
+        )
+        + cfg.norm_weight * sep["norm"]
+    )
+    want.backward()
+    torch.testing.assert_close(ua.grad, ub.grad, **tol)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_edge_cases_give_zero_not_nan(forest, dtype):
     cfg = LossConfig(max_norm=10.0)
     g = torch.Generator().manual_seed(0)

@@ -29,7 +29,7 @@ from torch import Tensor
 
 __all__ = [
     "NORM_SQ_FLOOR",
-    "COINCIDENT_SQ",
+    "COINCIDENT_REL",
     "KLEIN_DIFF_SQ_FLOOR",
     "KLEIN_BOUNDARY_EPS",
     "EXP0_MAX_ARG",
@@ -44,9 +44,12 @@ __all__ = [
     "from_klein",
     "einstein_midpoint",
     "segment_einstein_midpoint",
+    "segment_midpoint_parts",
     "exterior_angle",
     "pairwise_exterior_angle",
+    "angle_from_dots",
     "lca_depth",
+    "pairwise_lca_depth",
 ]
 
 NORM_SQ_FLOOR = 1e-30
@@ -54,10 +57,12 @@ NORM_SQ_FLOOR = 1e-30
 float32 resolution of any O(1) coordinate (6e-8) and representable in float32 (min normal 1.2e-38),
 so a zero vector gets a finite (zero) gradient instead of 0/0 while no real norm is changed."""
 
-COINCIDENT_SQ = 1e-30
-"""Two points whose space parts differ by less than this in squared norm are the same point (float32
-coordinates of size 1e-8 already differ by 1e-15): their exterior angle is 0 with a zero gradient.
-This is the case ``s == p`` of a leaf seen by one ray, whose prototype is that ray."""
+COINCIDENT_REL = {torch.float32: 1e-5, torch.float64: 1e-12}
+"""Two points whose space parts differ by at most this times the reference point's time coordinate
+``p0`` (its largest coordinate) are the same point at that precision: their exterior angle is 0 with a
+zero gradient. This is the case ``s == p`` of a leaf seen by one ray (or by identical rays), whose
+prototype lands within a few ulps (~1e-7 p0 in float32) of the ray; its angle would otherwise be
+rounding noise anywhere in [0, pi] with gradients ~1/|s - p|."""
 
 KLEIN_DIFF_SQ_FLOOR = {torch.float32: 1e-12, torch.float64: 1e-24}
 """Floor on ``|k_j - k_i|^2`` in :func:`lca_depth` (the segment parameter t is 0/0 for coincident
@@ -91,8 +96,8 @@ def _col(t: Tensor) -> Tensor:
 
 
 def _norm(x: Tensor) -> Tensor:
-    """``|x|`` over the last dim with a floored square (finite, zero gradient at x == 0)."""
-    return x.square().sum(-1).clamp_min(NORM_SQ_FLOOR).sqrt()
+    """``|x|`` over the last dim, floored at ``sqrt(NORM_SQ_FLOOR)`` (finite, zero gradient at x == 0)."""
+    return torch.linalg.vector_norm(x, dim=-1).clamp_min(NORM_SQ_FLOOR**0.5)
 
 
 def _safe_sqrt(x: Tensor) -> Tensor:
@@ -263,17 +268,35 @@ def segment_einstein_midpoint(
     The same stable form as :func:`einstein_midpoint`, with sums by ``index_add`` (one pass over the
     rows, no loop over groups). ``c`` is a scalar here. An empty segment gives the origin.
     """
-    cv = _curv(c, x)
-    x0, xs = _split(x)
-    w = torch.ones_like(x0) if weights is None else weights.to(x.dtype)
+    return segment_midpoint_parts(x[:, 0], x[:, 1:], segment_ids, n_segments, c, weights)
+
+
+def segment_midpoint_parts(
+    x0: Tensor,
+    xs: Tensor,
+    segment_ids: Tensor,
+    n_segments: int,
+    c=1.0,
+    weights: Tensor | None = None,
+    xs_norm: Tensor | None = None,
+) -> Tensor:
+    """:func:`segment_einstein_midpoint` of points given as time ``x0 [N]`` and space ``xs [N, D]``
+    parts (``xs_norm = |xs|`` if already computed), so that a caller slicing a batch once does not
+    pay a slice's backward pass per use."""
+    cv = _curv(c, xs)
     seg = segment_ids.long()
-    A = x0.new_zeros(n_segments).index_add_(0, seg, w * x0)
-    V = xs.new_zeros(n_segments, xs.shape[-1]).index_add_(0, seg, w.unsqueeze(-1) * xs)
-    r = _norm(xs)
+    r = _norm(xs) if xs_norm is None else xs_norm.clamp_min(NORM_SQ_FLOOR**0.5)
+    wx0 = x0 if weights is None else weights.to(xs.dtype) * x0
+    A = x0.new_zeros(n_segments).index_add_(0, seg, wx0)
+    wxs = xs if weights is None else weights.to(xs.dtype).unsqueeze(-1) * xs
+    V = xs.new_zeros(n_segments, xs.shape[-1]).index_add_(0, seg, wxs)
     vhat = V / _norm(V).unsqueeze(-1)
     short = 1.0 - vhat.square().sum(-1)  # 0, or 1 where V == 0
-    dev = (xs / r.unsqueeze(-1) - vhat[seg]).square().sum(-1) + short[seg]
-    gap = x0.new_zeros(n_segments).index_add_(0, seg, w * ((1.0 / cv) / (x0 + r) + 0.5 * r * dev))
+    dev = torch.linalg.vector_norm(xs / r.unsqueeze(-1) - vhat[seg], dim=-1).square() + short[seg]
+    per = (1.0 / cv) / (x0 + r) + 0.5 * r * dev
+    if weights is not None:
+        per = weights.to(xs.dtype) * per
+    gap = x0.new_zeros(n_segments).index_add_(0, seg, per)
     empty = A <= 0
     if bool(empty.any()):  # the origin: A = 1/sqrt(c), V = 0, gap = A
         one = 1.0 / cv.sqrt()
@@ -288,6 +311,8 @@ def segment_einstein_midpoint(
 
 def _angle_from_components(perp: Tensor, radial: Tensor, coincident: Tensor) -> Tensor:
     """``atan2(perp, radial)`` with 0 (and zero gradient) where the points coincide."""
+    if not bool(coincident.any()):
+        return torch.atan2(perp, radial)
     one = torch.ones_like(radial)
     a = torch.atan2(torch.where(coincident, one, perp), torch.where(coincident, one, radial))
     return torch.where(coincident, torch.zeros_like(a), a)
@@ -305,9 +330,9 @@ def exterior_angle(p: Tensor, s: Tensor, c=1.0) -> Tensor:
     perpendicular component ``|ss - a ps^|``; ``theta = atan2(perp, radial)``. Both are formed from
     ``delta = ss - ps``: ``perp = |delta - (ps^.delta) ps^|`` and, for ``a > 0``, the radial part as
     ``((a - r)(a + r)/c - perp^2 r^2) / (p0 a + s0 r)`` with ``a - r = ps^.delta`` (``r = |ps|``); so
-    the angle keeps full relative precision for nearby points. Coincident points (|delta|^2 below
-    :data:`COINCIDENT_SQ`) give 0 with a zero gradient. At ``ps == 0`` (p at the origin) the angle is
-    undefined; the result is pi/2 there.
+    the angle keeps full relative precision for nearby points. Coincident points (``|delta|`` at most
+    :data:`COINCIDENT_REL` ``* p0``) give 0 with a zero gradient. At ``ps == 0`` (p at the origin) the
+    angle is undefined; the result is pi/2 there.
     """
     cv = _curv(c, p)
     p0, ps = _split(p)
@@ -324,30 +349,51 @@ def exterior_angle(p: Tensor, s: Tensor, c=1.0) -> Tensor:
     den = torch.where(pos, p0 * a + s0 * r, torch.ones_like(a))
     rational = (a_minus_r * (a + r) / cv - perp.square() * r.square()) / den
     radial = cv.sqrt() * torch.where(pos, rational, direct)
-    coincident = delta.square().sum(-1) <= COINCIDENT_SQ
+    coincident = delta.square().sum(-1) <= (COINCIDENT_REL[p.dtype] * p0).square()
     return _angle_from_components(perp, radial, coincident)
 
 
 def pairwise_exterior_angle(p: Tensor, s: Tensor, c=1.0) -> Tensor:
-    """theta(p_m, s_b) for all pairs by matrix products: ``p [M, D+1]``, ``s [B, D+1]`` -> ``[B, M]``.
+    """theta(p_m, s_b) for all pairs by matrix products: ``p [M, D+1]``, ``s [B, D+1]`` -> ``[B, M]``
+    in ``s``'s dtype.
 
-    The same ``atan2(perp, radial)`` as :func:`exterior_angle`, with ``a = ss.ps^`` from one matmul and
-    ``perp^2 = |ss|^2 - a^2``, ``radial ~ p0 a - s0 |ps|``: O(B M + (B + M) D) memory. These cancel
-    for nearly aligned pairs (absolute angle error ~ sqrt(eps)|ss|/d(p,s) for pairs at distance d:
-    ~1e-3 rad in float32 at d ~ 0.3, |ss| ~ 1), so use :func:`exterior_angle` where small angles
-    matter (e.g. a ray against its own prototype: the leaf loss replaces those entries). ``c`` scalar.
+    The same ``atan2(perp, radial)`` as :func:`exterior_angle`, with ``a = ss.ps^`` from one matmul,
+    ``perp^2 = |ss|^2 - a^2`` and ``radial = sqrt(c)(p0 a - s0 |ps|)``: O(B M + (B + M) D) memory. Those
+    two cancel for nearby pairs, so they are formed in float64 (absolute angle error ~1e-8 |ss| / d
+    for a pair at distance d, below what float32 inputs resolve); coincident pairs (as in
+    :func:`exterior_angle`, at the precision of the inputs' dtype) give 0. ``c`` is a scalar.
     """
-    cv = _curv(c, p)
-    p0, ps = _split(p)
-    s0, ss = _split(s)
-    r = _norm(ps)  # [M]
-    phat = ps / r.unsqueeze(-1)
-    a = ss @ phat.transpose(0, 1)  # [B, M]
-    perp_sq = (ss.square().sum(-1).unsqueeze(-1) - a.square()).clamp_min(0)
-    radial = cv.sqrt() * (p0.unsqueeze(0) * a - s0.unsqueeze(-1) * r.unsqueeze(0))
-    perp = _safe_sqrt(perp_sq)
-    coincident = (perp_sq + radial.square()) <= COINCIDENT_SQ
-    return _angle_from_components(perp, radial, coincident)
+    rel = COINCIDENT_REL[s.dtype]
+    p64, s64 = p.double(), s.double()
+    ps = p64[:, 1:]
+    rp = _norm(ps)
+    ss = s64[:, 1:]
+    a = (ss @ ps.transpose(0, 1)) / rp
+    return angle_from_dots(a, ss.square().sum(-1), s64[:, 0], p64[:, 0], rp, _curv(c, p64), rel, s.dtype)
+
+
+def angle_from_dots(
+    a: Tensor,
+    ss_sq: Tensor,
+    s0: Tensor,
+    p0: Tensor,
+    rp: Tensor,
+    c: Tensor,
+    rel: float,
+    out_dtype: torch.dtype | None = None,
+) -> Tensor:
+    """The core of :func:`pairwise_exterior_angle`: ``a [B, M] = ss.ps^``, ``ss_sq = |ss|^2 [B]``,
+    ``s0 [B]``, ``p0 [M]``, ``rp = |ps| [M]`` (float64 for accuracy) -> theta ``[B, M]``; pairs with
+    ``|ss - ps| <= rel * p0`` give 0. The two cancelling differences are formed in the inputs'
+    dtype; the rest (square root, atan2) runs in ``out_dtype`` (default: the same)."""
+    perp_sq = (ss_sq.unsqueeze(-1) - a.square()).clamp_min(NORM_SQ_FLOOR)
+    sc = c.sqrt()
+    radial = (sc * p0).unsqueeze(0) * a - (sc * s0).unsqueeze(-1) * rp.unsqueeze(0)
+    with torch.no_grad():
+        coincident = perp_sq + (a - rp).square() <= (rel * p0).square()
+    if out_dtype is not None:
+        perp_sq, radial = perp_sq.to(out_dtype), radial.to(out_dtype)
+    return _angle_from_components(perp_sq.sqrt(), radial, coincident)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -387,3 +433,34 @@ def lca_depth(p: Tensor, q: Tensor, c=1.0) -> Tensor:
     lorentz = (alpha + beta).square() + 2.0 * alpha * beta * z
     sc = cv.sqrt()
     return torch.asinh(sc * _norm(m_space) / lorentz.sqrt()) / sc
+
+
+def pairwise_lca_depth(p: Tensor, c=1.0) -> Tensor:
+    """:func:`lca_depth` for all pairs of ``p [M, D+1]`` -> ``[M, M]`` (symmetric; the diagonal is
+    each point's distance from the origin), in ``p``'s dtype.
+
+    The same segment parameter and ``asinh`` form, from Gram matrices of the space and Klein
+    coordinates computed in float64 (their differences cancel for nearby pairs; float64 leaves an
+    absolute error ~1e-8, far below float32 resolution of the inputs). ``t`` carries no gradient, as in
+    :func:`lca_depth`. A few matmuls of M x D: use it to score many triplets of few prototypes.
+    """
+    cv = _curv(c, p).double()
+    x = p.double()
+    p0, ps = x[:, 0], x[:, 1:]
+    gram = ps @ ps.transpose(0, 1)  # ps_i . ps_j
+    sq = torch.diagonal(gram)
+    with torch.no_grad():
+        k_gram = gram / (p0.unsqueeze(0) * p0.unsqueeze(1))
+        k_sq = torch.diagonal(k_gram)
+        dk_sq = (k_sq.unsqueeze(1) + k_sq.unsqueeze(0) - 2.0 * k_gram).clamp_min(
+            KLEIN_DIFF_SQ_FLOOR[torch.float64]
+        )
+        t = ((k_sq.unsqueeze(1) - k_gram) / dk_sq).clamp(0.0, 1.0)  # row i: from p_i towards p_j
+    alpha = (1.0 - t) / p0.unsqueeze(1)
+    beta = t / p0.unsqueeze(0)
+    m_sq = alpha.square() * sq.unsqueeze(1) + 2.0 * alpha * beta * gram + beta.square() * sq.unsqueeze(0)
+    z = (cv * (p0.unsqueeze(1) * p0.unsqueeze(0) - gram) - 1.0).clamp_min(0)
+    lorentz = (alpha + beta).square() + 2.0 * alpha * beta * z
+    sc = cv.sqrt()
+    depth = torch.asinh(sc * _safe_sqrt(m_sq.clamp_min(0)) / lorentz.sqrt()) / sc
+    return depth.to(p.dtype)

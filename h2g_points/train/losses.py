@@ -162,7 +162,7 @@ class Forest:
 
 
 # ----------------------------------------------------------------------------------------------
-# prototypes
+# prototypes and the angle / compactness terms
 
 
 @dataclass
@@ -173,6 +173,22 @@ class BatchPrototypes:
     inverse: Tensor  # [B] each ray's index into `leaves`
     prototypes: Tensor  # [M, D+1] on the hyperboloid
     counts: Tensor  # [M] rays per observed leaf
+
+
+@dataclass
+class _Rays:
+    """A batch split once into time and space parts (every slice of ``s`` used in the graph costs a
+    full-size zero-fill and copy in the backward pass, so the losses share one split)."""
+
+    s: Tensor  # [B, D+1] the batch itself
+    s0: Tensor  # [B]
+    ss: Tensor  # [B, D]
+    r: Tensor  # [B] |ss|
+
+
+def _rays(s: Tensor) -> _Rays:
+    s0, ss = torch.split(s, [1, s.shape[1] - 1], dim=1)
+    return _Rays(s, s0.squeeze(1), ss, torch.linalg.vector_norm(ss, dim=-1))
 
 
 def _check_batch(s: Tensor, leaf_labels: Tensor, n_leaves: int | None, name: str = "s") -> None:
@@ -191,34 +207,148 @@ def _check_batch(s: Tensor, leaf_labels: Tensor, n_leaves: int | None, name: str
         raise InputError(f"leaf_labels: expected values in 0{top} (leaves of the forest), got {lo}..{hi}")
 
 
-def batch_prototypes(s: Tensor, leaf_labels: Tensor, c=1.0) -> BatchPrototypes:
-    """Leaf prototypes ``p_l = E_mid({s_r : y_r = l})`` of the observed leaves (segmented, no loop)."""
-    _check_batch(s, leaf_labels, None)
+def _prototypes(rays: _Rays, leaf_labels: Tensor, c) -> BatchPrototypes:
     leaves, inverse, counts = torch.unique(leaf_labels.long(), return_inverse=True, return_counts=True)
-    protos = lorentz.segment_einstein_midpoint(s, inverse, int(leaves.numel()), c)
+    protos = lorentz.segment_midpoint_parts(rays.s0, rays.ss, inverse, int(leaves.numel()), c, xs_norm=rays.r)
     return BatchPrototypes(leaves, inverse, protos, counts)
 
 
+def batch_prototypes(s: Tensor, leaf_labels: Tensor, c=1.0) -> BatchPrototypes:
+    """Leaf prototypes ``p_l = E_mid({s_r : y_r = l})`` of the observed leaves (segmented, no loop)."""
+    _check_batch(s, leaf_labels, None)
+    return _prototypes(_rays(s), leaf_labels, c)
+
+
 def _zero(s: Tensor) -> Tensor:
-    """A 0 connected to the graph of ``s`` (so that ``backward()`` works when every term is 0)."""
+    """A 0 connected to the graph of ``s`` (so that ``backward()`` works when a term is 0)."""
     return s.reshape(-1)[:1].sum() * 0.0
-
-
-def _angle_ce(query: Tensor, refs: Tensor, target: Tensor, c, tau: float) -> Tensor:
-    """Cross-entropy of classifying ``query [Q, D+1]`` against ``refs [K, D+1]`` with logits
-    ``-theta(ref, query) / tau``; the target entries use the precise elementwise angle."""
-    theta = lorentz.pairwise_exterior_angle(refs, query, c)  # [Q, K]
-    theta_t = lorentz.exterior_angle(refs[target], query, c)  # [Q]
-    theta = theta.scatter(1, target.unsqueeze(1), theta_t.unsqueeze(1))
-    return F.cross_entropy(-theta / tau, target)
 
 
 def leaf_angle_loss(s: Tensor, protos: BatchPrototypes, c=1.0, tau: float = 0.22) -> Tensor:
     """``L_leaf``: mean over rays of ``-log softmax_v(-theta(p_v, s_r) / tau)[y_r]`` over the observed
-    leaves; 0 when only one leaf is observed."""
+    leaves (:func:`~h2g_points.geometry.lorentz.pairwise_exterior_angle`); 0 with one leaf."""
     if protos.leaves.numel() < 2:
         return _zero(s)
-    return _angle_ce(s, protos.prototypes, protos.inverse, c, tau)
+    theta = lorentz.pairwise_exterior_angle(protos.prototypes, s, c)  # [B, M]
+    return F.cross_entropy(-theta / tau, protos.inverse)
+
+
+def compactness_loss(s: Tensor, protos: BatchPrototypes, c=1.0, margin: float = 0.25) -> Tensor:
+    """``L_comp``: mean over rays of ``ReLU(d(s_r, sg(p_{y_r})) - margin)^2`` (prototype detached)."""
+    d = lorentz.distance(s, protos.prototypes.detach()[protos.inverse], c)
+    return F.relu(d - margin).square().mean()
+
+
+def _precise(x: Tensor, x64: Tensor) -> Tensor:
+    """``x64``'s value (float64, computed without a graph) with ``x``'s gradient (the batch's dtype):
+    the differences that cancel need float64 values, gradients do not need float64 arithmetic."""
+    x = x.double()
+    return x + (x64 - x).detach()
+
+
+class _PreciseDots(torch.autograd.Function):
+    """``x @ y.T`` as a float64 value from ``x64`` (= ``x`` in float64), returned twice; the second
+    copy passes no gradient to ``y`` (the stop-gradient on the prototypes of the compactness term).
+    Backward runs in ``x``'s dtype; both copies share one matmul forward and backward."""
+
+    @staticmethod
+    def forward(ctx, x, x64, y):
+        ctx.save_for_backward(x, y)
+        d = x64 @ y.to(x64.dtype).transpose(0, 1)
+        return d, d.clone()
+
+    @staticmethod
+    def backward(ctx, g_full, g_sg):
+        x, y = ctx.saved_tensors
+        dt = x.dtype
+        gx = (g_full + g_sg).to(dt) @ y.to(dt) if ctx.needs_input_grad[0] else None
+        gy = (g_full.to(dt).transpose(0, 1) @ x).to(y.dtype) if ctx.needs_input_grad[2] else None
+        return gx, None, gy
+
+
+@dataclass
+class _Fused:
+    """Per-batch quantities shared by the terms of :func:`hierarchy_loss` (float64 values)."""
+
+    protos: BatchPrototypes  # prototypes in the batch's dtype
+    a: Tensor  # [B, M] ss . p^_m (p^ = unit direction of the prototype's space part)
+    a_sg: Tensor  # [B, M] the same, passing no gradient to the prototypes
+    s0: Tensor  # [B]
+    r: Tensor  # [B] |ss|
+    p0: Tensor  # [M]
+    rp: Tensor  # [M] |ps|
+
+
+def _fused(rays: _Rays, leaf_labels: Tensor, c) -> _Fused:
+    """Prototypes and the ray-prototype dot products from ONE matmul.
+
+    The prototype of leaf g is ``(A_g, V_g) / (sqrt(c) sqrt((A_g - |V_g|)(A_g + |V_g|)))`` with
+    ``A_g = sum x0``, ``V_g = sum xs`` over its rays (the Einstein midpoint). Its space direction is
+    ``V^_g``, so the matrix ``a = ss . V^`` [B, M] serves the leaf angles (``ss . p^``), the
+    compactness distances and the midpoint itself: ``A_g - |V_g| = sum_i [(1/c)/(x0_i + |xs_i|) +
+    (|xs_i| - xs_i . V^_g)]``, non-negative terms (the stable form of
+    :func:`~h2g_points.geometry.lorentz.segment_einstein_midpoint`, its per-ray term read off the
+    matrix instead of another pass over the rays). ``a``, ``|xs|`` and ``V`` get float64 values (the
+    angle's ``|ss|^2 - a^2`` and the distance's ``-c<s,p>_L - 1`` cancel for nearby pairs), their
+    gradients are computed in the batch's dtype.
+    """
+    dt = rays.ss.dtype
+    leaves, inv, counts = torch.unique(leaf_labels.long(), return_inverse=True, return_counts=True)
+    M = int(leaves.numel())
+    ss = rays.ss
+    with torch.no_grad():
+        ss64 = rays.s.detach().double()[:, 1:]  # casting the contiguous batch is faster than the view
+        r64 = torch.linalg.vector_norm(ss64, dim=-1)
+        V64 = ss64.new_zeros(M, ss.shape[1]).index_add_(0, inv, ss64)
+    r = _precise(rays.r, r64).clamp_min(lorentz.NORM_SQ_FLOOR**0.5)
+    V = _precise(ss.new_zeros(M, ss.shape[1]).index_add_(0, inv, ss), V64)
+    s0 = rays.s0.double()
+    cv = lorentz._curv(c, r)
+    nV = lorentz._norm(V)
+    vhat = V / nV.unsqueeze(1)
+    a, a_sg = _PreciseDots.apply(ss, ss64, vhat)
+    a_own = a.gather(1, inv.unsqueeze(1)).squeeze(1)
+    A = s0.new_zeros(M).index_add_(0, inv, s0)
+    gap = s0.new_zeros(M).index_add_(0, inv, (1.0 / cv) / (s0 + r) + (r - a_own).clamp_min(0))
+    scale = 1.0 / (cv.sqrt() * lorentz._safe_sqrt(gap * (A + nV)))
+    p0, ps = A * scale, V * scale.unsqueeze(1)
+    protos = torch.cat([p0.unsqueeze(1), ps], dim=1).to(dt)
+    return _Fused(BatchPrototypes(leaves, inv, protos, counts), a, a_sg, s0, r, p0, nV * scale)
+
+
+def _fused_leaf(f: _Fused, c, tau: float, dt: torch.dtype) -> Tensor | None:
+    if f.protos.leaves.numel() < 2:
+        return None
+    cv = lorentz._curv(c, f.a)
+    theta = lorentz.angle_from_dots(f.a, f.r.square(), f.s0, f.p0, f.rp, cv, lorentz.COINCIDENT_REL[dt], dt)
+    return F.cross_entropy(-theta / tau, f.protos.inverse)
+
+
+def _fused_compact(f: _Fused, c, margin: float, dt: torch.dtype) -> Tensor:
+    inv = f.protos.inverse
+    cv = lorentz._curv(c, f.a)
+    dot = f.a_sg.gather(1, inv.unsqueeze(1)).squeeze(1) * f.rp.detach()[inv]  # ss . sg(ps_y)
+    z = (cv * (f.s0 * f.p0.detach()[inv] - dot) - 1.0).clamp_min(0)  # -c<s, sg(p)>_L - 1
+    d = 2.0 * torch.asinh(lorentz._safe_sqrt(0.5 * z)) / cv.sqrt()
+    return F.relu(d.to(dt) - margin).square().mean()
+
+
+def _root_loss(
+    rays: _Rays | None, protos: BatchPrototypes, forest: Forest, c, tau: float, centroid: str
+) -> Tensor | None:
+    roots = forest.leaf_roots.to(protos.leaves.device)[protos.leaves]  # [M] root node per leaf
+    uroots, rinv = torch.unique(roots, return_inverse=True)
+    R = int(uroots.numel())
+    if R < 2:
+        return None
+    if centroid == "prototypes":
+        q = lorentz.segment_einstein_midpoint(protos.prototypes, rinv, R, c)
+    elif centroid == "rays":
+        q = lorentz.segment_midpoint_parts(rays.s0, rays.ss, rinv[protos.inverse], R, c, xs_norm=rays.r)
+    else:
+        raise InputError(f"centroid: expected 'prototypes' or 'rays', got {centroid!r}")
+    theta = lorentz.pairwise_exterior_angle(q, protos.prototypes, c)  # [M, R]
+    return F.cross_entropy(-theta / tau, rinv)
 
 
 def root_angle_loss(
@@ -236,25 +366,8 @@ def root_angle_loss(
     dominate the root's direction; the default) or of all rays under rho (``"rays"``, the paper's
     formula). 0 when only one root is observed.
     """
-    roots = forest.leaf_roots.to(protos.leaves.device)[protos.leaves]  # [M] root node per leaf
-    uroots, rinv = torch.unique(roots, return_inverse=True)
-    R = int(uroots.numel())
-    if R < 2:
-        return _zero(s)
-    if centroid == "prototypes":
-        q = lorentz.segment_einstein_midpoint(protos.prototypes, rinv, R, c)
-    elif centroid == "rays":
-        q = lorentz.segment_einstein_midpoint(s, rinv[protos.inverse], R, c)
-    else:
-        raise InputError(f"centroid: expected 'prototypes' or 'rays', got {centroid!r}")
-    return _angle_ce(protos.prototypes, q, rinv, c, tau)
-
-
-def compactness_loss(s: Tensor, protos: BatchPrototypes, c=1.0, margin: float = 0.5) -> Tensor:
-    """``L_comp``: mean over rays of ``ReLU(d(s_r, sg(p_{y_r})) - margin)^2`` (prototype detached)."""
-    target = protos.prototypes.detach()[protos.inverse]
-    d = lorentz.distance(s, target, c)
-    return F.relu(d - margin).square().mean()
+    out = _root_loss(_rays(s) if centroid == "rays" else None, protos, forest, c, tau, centroid)
+    return _zero(s) if out is None else out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -330,13 +443,13 @@ def sample_lca_triplets(
 
 def lca_order_loss(prototypes: Tensor, triplets: Tensor, c=1.0, tau: float = 0.5) -> Tensor:
     """``L_LCA``: mean over triplets of ``-log softmax(d_o(i,j), d_o(i,k), d_o(j,k)) / tau)[0]``;
-    ``triplets [T, 3]`` index ``prototypes [M, D+1]``. 0 when ``T == 0``."""
+    ``triplets [T, 3]`` index ``prototypes [M, D+1]``. 0 when ``T == 0``. The depths come from one
+    all-pairs :func:`~h2g_points.geometry.lorentz.pairwise_lca_depth` of the M prototypes."""
     if triplets.numel() == 0:
         return _zero(prototypes)
-    pi, pj, pk = (prototypes[triplets[:, a]] for a in range(3))
-    d = torch.stack(
-        [lorentz.lca_depth(pi, pj, c), lorentz.lca_depth(pi, pk, c), lorentz.lca_depth(pj, pk, c)], dim=1
-    )
+    depth = lorentz.pairwise_lca_depth(prototypes, c)  # [M, M]
+    i, j, k = triplets.unbind(1)
+    d = torch.stack([depth[i, j], depth[i, k], depth[j, k]], dim=1)
     return -torch.log_softmax(d / tau, dim=1)[:, 0].mean()
 
 
@@ -370,26 +483,38 @@ def hierarchy_loss(
     lambda_comp = 0.5, lambda_LCA = 0.025``, as GARField weights its grouping loss as a whole; the
     max-norm regulariser "does not define hierarchy relations" and stays outside with its own weight.
 
-    A term whose ``use_*`` flag is off is skipped (reported as 0). ``parts`` holds detached scalars:
-    ``leaf, root, compact, lca, norm, total`` and the counts ``n_leaves, n_roots, n_triplets``.
-    ``s [B, D+1]`` on the hyperboloid of curvature ``c``; ``leaf_labels [B]`` in ``0..L-1``.
+    A term whose ``use_*`` flag is off is skipped (reported as 0), as is the norm term when
+    ``norm_weight`` is 0. ``parts`` holds detached scalars: ``leaf, root, compact, lca, norm, total``
+    and the counts ``n_leaves, n_roots, n_triplets``. ``s [B, D+1]`` on the hyperboloid of curvature
+    ``c``; ``leaf_labels [B]`` in ``0..L-1``. The terms share one split of ``s`` and one float64
+    matrix of ray-prototype dot products that also yields the prototypes (see :func:`_fused`); the
+    standalone term functions compute the same values separately (the tests hold them equal).
     """
     _check_batch(s, leaf_labels, forest.n_leaves)
-    protos = batch_prototypes(s, leaf_labels, c)
-    zero = _zero(s)
-    leaf = leaf_angle_loss(s, protos, c, cfg.tau_leaf) if cfg.use_leaf else zero
-    root = root_angle_loss(s, protos, forest, c, cfg.tau_root, cfg.root_centroid) if cfg.use_root else zero
-    comp = compactness_loss(s, protos, c, cfg.compact_margin) if cfg.use_compact else zero
+    rays = _rays(s)
+    fused = _fused(rays, leaf_labels, c)
+    protos = fused.protos
+    zero = s.new_zeros(())
+    leaf = _fused_leaf(fused, c, cfg.tau_leaf, s.dtype) if cfg.use_leaf else None
+    leaf = zero if leaf is None else leaf
+    comp = _fused_compact(fused, c, cfg.compact_margin, s.dtype) if cfg.use_compact else zero
+    root = _root_loss(rays, protos, forest, c, cfg.tau_root, cfg.root_centroid) if cfg.use_root else None
+    root = zero if root is None else root
     n_trip = 0
+    lca = zero
     if cfg.use_lca:
         trip = sample_lca_triplets(forest, protos.leaves, cfg.lca_triplets, generator)
         n_trip = int(trip.shape[0])
-        lca = lca_order_loss(protos.prototypes, trip, c, cfg.tau_lca)
-    else:
-        lca = zero
-    norm = max_norm_loss(s, c, cfg.max_norm) if cfg.norm_weight > 0 else zero
+        if n_trip:
+            lca = lca_order_loss(protos.prototypes, trip, c, cfg.tau_lca)
+    norm = zero
+    if cfg.norm_weight > 0:
+        sc = lorentz._curv(c, fused.r).sqrt()
+        norm = F.relu(torch.asinh(sc * fused.r) / sc - cfg.max_norm).square().mean().to(s.dtype)
     hier = cfg.leaf_weight * leaf + cfg.root_weight * root + cfg.compact_weight * comp + cfg.lca_weight * lca
     total = cfg.hierarchy_weight * hier + cfg.norm_weight * norm
+    if s.requires_grad and not total.requires_grad:  # every term 0: keep backward() working
+        total = total + _zero(s)
     n_roots = int(torch.unique(forest.leaf_roots[protos.leaves.cpu()]).numel())
     parts = _parts(
         s,
@@ -445,7 +570,7 @@ def euclidean_loss(
     M = int(leaves.numel())
     sums = fn.new_zeros(M, fn.shape[1]).index_add_(0, inverse, fn)
     protos = F.normalize(sums, dim=-1, eps=1e-12)
-    zero = _zero(f)
+    zero = f.new_zeros(())
     if cfg.use_leaf and M >= 2:
         leaf = F.cross_entropy(fn @ protos.T / temperature, inverse)
     else:
@@ -470,5 +595,7 @@ def euclidean_loss(
     total = cfg.hierarchy_weight * (
         cfg.leaf_weight * leaf + cfg.root_weight * root + cfg.compact_weight * comp
     )
+    if f.requires_grad and not total.requires_grad:  # every term 0: keep backward() working
+        total = total + _zero(f)
     parts = _parts(f, leaf=leaf, root=root, compact=comp, total=total, n_leaves=M, n_roots=R)
     return total, parts
