@@ -26,7 +26,8 @@ if(CMAKE_CXX_COMPILER_ID MATCHES "GNU|Clang")
   if(H2G_NATIVE AND H2G_HAS_MARCH_NATIVE)
     target_compile_options(_core PRIVATE -march=native)
   endif()
-  target_compile_options(_core PRIVATE -O3 -fno-math-errno)
+  # no errno and no FP traps (never used): lets the compiler vectorise sqrt, floor and selects
+  target_compile_options(_core PRIVATE -O3 -fno-math-errno -fno-trapping-math)
 endif()
 
 install(TARGETS _core LIBRARY DESTINATION h2g_points/render)
