@@ -341,6 +341,33 @@ def test_exterior_angle_of_nearby_points_in_float32():
         assert err < 200 * 6e-8 * 12 / eps, (eps, err)  # conditioning of the inputs' rounding
 
 
+def test_pairwise_angle_of_nearby_points_in_float32():
+    # the matmul form computes its cancelling differences in float64: as precise as the elementwise
+    c = 1.0
+    g = torch.Generator().manual_seed(6)
+    u = torch.randn(40, 6, generator=g, dtype=torch.float64) * 2
+    w = u + 1e-3 * torch.randn(40, 6, generator=g, dtype=torch.float64)
+    p, s = L.project(u.float()), L.project(w.float())
+    ref = L.exterior_angle(p.double(), s.double(), c)
+    pw = torch.diagonal(L.pairwise_exterior_angle(p, s, c))
+    assert pw.dtype == torch.float32
+    assert float((pw.double() - ref).abs().max()) < 1e-4
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_a_point_and_its_own_midpoint_have_angle_zero(dtype):
+    # a leaf seen by one ray: its prototype is the ray up to rounding; the angle must be 0, not noise
+    g = torch.Generator().manual_seed(8)
+    s = L.project((torch.randn(200, 16, generator=g, dtype=torch.float64) * 1.5).to(dtype))
+    p = L.segment_einstein_midpoint(s, torch.arange(200), 200)
+    assert torch.all(L.exterior_angle(p, s) == 0)
+    assert torch.all(torch.diagonal(L.pairwise_exterior_angle(p, s)) == 0)
+    # while a point a little further out along the same ray is at angle ~0 and one further in at ~pi
+    out = L.project(s[:, 1:] * 1.01)
+    assert float(L.exterior_angle(s, out).max()) < 1e-2
+    assert float(L.exterior_angle(out, s).min()) > math.pi - 1e-2
+
+
 # ----------------------------------------------------------------------------------------------
 # LCA depth
 
@@ -372,6 +399,21 @@ def test_lca_depth_matches_mpmath_and_geodesic_minimum(c):
         # symmetric; an endpoint closest to the origin gives its own depth
         torch.testing.assert_close(L.lca_depth(q64, p64, c), L.lca_depth(p64, q64, c))
         torch.testing.assert_close(L.lca_depth(p64, p64, c), L.distance0(p64, c))
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_pairwise_lca_depth_matches_elementwise(dtype):
+    for c in CURVS:
+        p = rand_points(12, 5, c, dtype, seed=11)
+        pw = L.pairwise_lca_depth(p, c)
+        assert pw.shape == (12, 12) and pw.dtype == dtype
+        full = L.lca_depth(p.unsqueeze(1), p.unsqueeze(0), c)
+        torch.testing.assert_close(pw, full, **TOL[dtype])
+        torch.testing.assert_close(torch.diagonal(pw), L.distance0(p, c), **TOL[dtype])
+    u = _u(5, 3, 12)
+    assert torch.autograd.gradcheck(
+        lambda u: L.pairwise_lca_depth(L.project(u, 0.6), 0.6), (u,), eps=1e-6, atol=1e-6
+    )
 
 
 def test_lca_depth_orders_siblings_above_cousins():

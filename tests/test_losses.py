@@ -401,6 +401,13 @@ def test_edge_cases_give_zero_not_nan(forest, dtype):
     assert float(parts["leaf"]) == 0 and float(parts["root"]) == 0 and float(parts["lca"]) == 0
     parts, _ = run([0, 0, 1, 2, 2, 3])  # one root (A), no cousin for any pair's parent... (0,1 | 2,3): valid
     assert float(parts["root"]) == 0 and float(parts["leaf"]) > 0
+    # singleton leaves: every ray is its own prototype, so its target angle is 0 (not rounding noise)
+    s1 = L.project(torch.randn(4, 6, generator=g, dtype=torch.float64).to(dtype) * 2)
+    pr1 = batch_prototypes(s1, torch.tensor([0, 1, 8, 12]))
+    assert torch.all(torch.diagonal(L.pairwise_exterior_angle(pr1.prototypes, s1)) == 0)
+    far = 20.0 * torch.eye(4, 6, dtype=dtype)  # others at right angles: the leaf loss is ~0
+    parts, _ = run([0, 1, 8, 12], far)
+    assert float(parts["leaf"]) < 1e-4  # a target angle of pi/2 (rounding noise) would give ~5e-3
     parts, _ = run([0, 1, 8, 12])  # singleton leaves, no valid triplet
     assert float(parts["compact"]) == 0 and float(parts["lca"]) == 0 and float(parts["n_triplets"]) == 0
     pr = batch_prototypes(L.project(torch.eye(4, 6, dtype=dtype)), torch.tensor([0, 1, 8, 12]))

@@ -30,6 +30,7 @@ from torch import Tensor
 __all__ = [
     "NORM_SQ_FLOOR",
     "COINCIDENT_REL",
+    "PAIRWISE_COINCIDENT_REL",
     "KLEIN_DIFF_SQ_FLOOR",
     "KLEIN_BOUNDARY_EPS",
     "EXP0_MAX_ARG",
@@ -63,6 +64,11 @@ COINCIDENT_REL = {torch.float32: 1e-5, torch.float64: 1e-12}
 zero gradient. This is the case ``s == p`` of a leaf seen by one ray (or by identical rays), whose
 prototype lands within a few ulps (~1e-7 p0 in float32) of the ray; its angle would otherwise be
 rounding noise anywhere in [0, pi] with gradients ~1/|s - p|."""
+
+PAIRWISE_COINCIDENT_REL = {torch.float32: 1e-5, torch.float64: 1e-7}
+"""The same for the matmul forms (:func:`pairwise_exterior_angle`, :func:`angle_from_dots`): their
+float64 ``|ss|^2 - a^2`` resolves ``|s - p|`` down to ~1e-8 |ss| only, so float64 inputs closer than
+1e-7 p0 count as coincident there."""
 
 KLEIN_DIFF_SQ_FLOOR = {torch.float32: 1e-12, torch.float64: 1e-24}
 """Floor on ``|k_j - k_i|^2`` in :func:`lca_depth` (the segment parameter t is 0/0 for coincident
@@ -359,17 +365,21 @@ def pairwise_exterior_angle(p: Tensor, s: Tensor, c=1.0) -> Tensor:
 
     The same ``atan2(perp, radial)`` as :func:`exterior_angle`, with ``a = ss.ps^`` from one matmul,
     ``perp^2 = |ss|^2 - a^2`` and ``radial = sqrt(c)(p0 a - s0 |ps|)``: O(B M + (B + M) D) memory. Those
-    two cancel for nearby pairs, so they are formed in float64 (absolute angle error ~1e-8 |ss| / d
-    for a pair at distance d, below what float32 inputs resolve); coincident pairs (as in
-    :func:`exterior_angle`, at the precision of the inputs' dtype) give 0. ``c`` is a scalar.
+    two cancel for nearby pairs, so they are formed in float64 with the time coordinates recomputed
+    from the space parts (``x0 = sqrt(1/c + |xs|^2)``: a float32 ``x0`` is rounded on its own); the
+    absolute angle error is then ~1e-8 |ss| / d for a pair at distance d, below what float32 inputs
+    resolve. Coincident pairs (closer than :data:`PAIRWISE_COINCIDENT_REL` ``* p0``) give 0. ``c`` is a
+    scalar.
     """
-    rel = COINCIDENT_REL[s.dtype]
-    p64, s64 = p.double(), s.double()
-    ps = p64[:, 1:]
+    rel = PAIRWISE_COINCIDENT_REL[s.dtype]
+    cv = _curv(c, p).double()
+    ps, ss = p.double()[:, 1:], s.double()[:, 1:]
     rp = _norm(ps)
-    ss = s64[:, 1:]
+    ss_sq = ss.square().sum(-1)
+    p0 = (1.0 / cv + rp.square()).sqrt()  # time coordinates from the space parts, in float64
+    s0 = (1.0 / cv + ss_sq).sqrt()
     a = (ss @ ps.transpose(0, 1)) / rp
-    return angle_from_dots(a, ss.square().sum(-1), s64[:, 0], p64[:, 0], rp, _curv(c, p64), rel, s.dtype)
+    return angle_from_dots(a, ss_sq, s0, p0, rp, cv, rel, s.dtype)
 
 
 def angle_from_dots(

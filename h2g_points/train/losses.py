@@ -290,7 +290,8 @@ def _fused(rays: _Rays, leaf_labels: Tensor, c) -> _Fused:
     :func:`~h2g_points.geometry.lorentz.segment_einstein_midpoint`, its per-ray term read off the
     matrix instead of another pass over the rays). ``a``, ``|xs|`` and ``V`` get float64 values (the
     angle's ``|ss|^2 - a^2`` and the distance's ``-c<s,p>_L - 1`` cancel for nearby pairs), their
-    gradients are computed in the batch's dtype.
+    gradients are computed in the batch's dtype. Time coordinates are read from the space parts
+    (``x0 = sqrt(1/c + |xs|^2)``), so that they agree with them to float64 precision.
     """
     dt = rays.ss.dtype
     leaves, inv, counts = torch.unique(leaf_labels.long(), return_inverse=True, return_counts=True)
@@ -302,8 +303,8 @@ def _fused(rays: _Rays, leaf_labels: Tensor, c) -> _Fused:
         V64 = ss64.new_zeros(M, ss.shape[1]).index_add_(0, inv, ss64)
     r = _precise(rays.r, r64).clamp_min(lorentz.NORM_SQ_FLOOR**0.5)
     V = _precise(ss.new_zeros(M, ss.shape[1]).index_add_(0, inv, ss), V64)
-    s0 = rays.s0.double()
     cv = lorentz._curv(c, r)
+    s0 = (1.0 / cv + r.square()).sqrt()  # from the space part: consistent with |xs| in float64
     nV = lorentz._norm(V)
     vhat = V / nV.unsqueeze(1)
     a, a_sg = _PreciseDots.apply(ss, ss64, vhat)
@@ -320,7 +321,9 @@ def _fused_leaf(f: _Fused, c, tau: float, dt: torch.dtype) -> Tensor | None:
     if f.protos.leaves.numel() < 2:
         return None
     cv = lorentz._curv(c, f.a)
-    theta = lorentz.angle_from_dots(f.a, f.r.square(), f.s0, f.p0, f.rp, cv, lorentz.COINCIDENT_REL[dt], dt)
+    theta = lorentz.angle_from_dots(
+        f.a, f.r.square(), f.s0, f.p0, f.rp, cv, lorentz.PAIRWISE_COINCIDENT_REL[dt], dt
+    )
     return F.cross_entropy(-theta / tau, f.protos.inverse)
 
 
