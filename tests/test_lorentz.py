@@ -506,3 +506,12 @@ def test_gradients_finite_at_edge_cases(dtype):
         assert torch.isfinite(total).all()
         total.sum().backward()
         assert torch.isfinite(ua.grad).all() and torch.isfinite(ub.grad).all()
+
+
+def test_public_surface():
+    import h2g_points.geometry as geometry
+
+    for name in geometry.__all__:
+        assert hasattr(geometry, name), name
+    for name in L.__all__:
+        assert hasattr(L, name), name

@@ -437,14 +437,15 @@ def test_gradcheck_hierarchy_loss_float64(forest):
     # cannot: it is checked below with the prototypes held fixed
     cfg = LossConfig(max_norm=1.2, lca_triplets=64, use_compact=False)
 
-    def fn(u):
+    def fn(u, c):
         total, parts = hierarchy_loss(
             L.project(u, c), labels, forest, cfg, c, torch.Generator().manual_seed(0)
         )
         assert all(float(parts[k]) > 0 for k in ("leaf", "root", "lca", "norm"))
         return total
 
-    assert torch.autograd.gradcheck(fn, (u.clone().requires_grad_(True),), eps=1e-6, atol=1e-6)
+    ct = torch.tensor(c, dtype=torch.float64, requires_grad=True)  # a learnable curvature too
+    assert torch.autograd.gradcheck(fn, (u.clone().requires_grad_(True), ct), eps=1e-6, atol=1e-6)
     protos = batch_prototypes(L.project(u, c), labels, c)
     v = (
         u + 0.2 * torch.randn(u.shape, generator=torch.Generator().manual_seed(1), dtype=u.dtype)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import statistics
 import sys
 import time
@@ -96,7 +97,7 @@ def bench(B: int, D: int, n_leaves: int, n_roots: int, threads: int, repeats: in
     # and the shared dot-product matrix are computed in every row)
     off = dict(use_leaf=False, use_root=False, use_compact=False, use_lca=False, norm_weight=0.0)
     only = {
-        "prototypes": {},
+        "none (prototypes, forward only)": {},
         "leaf": {"use_leaf": True},
         "root": {"use_root": True},
         "compact": {"use_compact": True},
@@ -132,11 +133,13 @@ def main() -> int:
     ap.add_argument("--no-write", action="store_true", help="print only, leave BENCHMARKS.md alone")
     args = ap.parse_args()
     default_threads = torch.get_num_threads()
+    load_before = os.getloadavg()[0]
     rows = [
         bench(args.batch, args.dim, args.leaves, args.roots, t, args.repeats, args.curvature)
         for t in args.threads
     ]
     torch.set_num_threads(default_threads)
+    load = [round(load_before, 2), round(os.getloadavg()[0], 2)]
     result = {
         "benchmark": "losses",
         "batch": args.batch,
@@ -146,6 +149,7 @@ def main() -> int:
         "dtype": "float32",
         "repeats": args.repeats,
         "machine": machine_line(),
+        "load_average_1min": load,
         "results": rows,
     }
     print(json.dumps(result, indent=2))
@@ -156,8 +160,10 @@ def main() -> int:
             "",
             f"`{cmd.strip()}` on {machine_line()}.",
             f"B = {args.batch} rays, D = {args.dim}, {args.leaves} leaves in {args.roots} trees, float32, "
-            f"{rows[0]['triplets']} LCA triplets; median of {args.repeats} calls after warm-up "
-            "(the machine is shared with teammates: figures are noisy).",
+            f"{rows[0]['triplets']} LCA triplets; median of {args.repeats} calls after warm-up. The "
+            f"machine is shared with teammates (1-min load average {load[0]} before, {load[1]} after "
+            "on 2 cores), so figures are noisy and inflated; with busy cores 2 threads suffer from "
+            "OpenMP contention.",
             "",
             "| threads | forward ms | forward + backward ms | one term only (fwd + bwd, ms; prototypes always) |",
             "|---|---|---|---|",
