@@ -65,16 +65,26 @@ def _tensor(name: str, x) -> torch.Tensor:
     return x
 
 
-def _check_finite(name: str, t: torch.Tensor) -> None:
-    if t.numel() == 0:
-        return
+def _check_numbers_torch(means, quats, scales, opacities, values) -> list[int]:
+    """The counts of ``_core.check_splats``, computed with torch (any device)."""
     with torch.no_grad():
-        # one cheap reduction first (NaN/inf propagate); the exact count only when it fails
-        if torch.isfinite(t.sum()):
-            return
-        bad = int((~torch.isfinite(t)).sum())
-    if bad:
-        raise InputError(f"{name} must be finite, found {bad} non-finite entries in {_shape(t)}")
+        counts = [int((~torch.isfinite(t)).sum()) for t in (means, quats, scales, opacities, values)]
+        counts.append(int((scales < 0).sum()))
+        counts.append(int(((opacities < 0) | (opacities > 1)).sum()))
+        counts.append(int((quats.square().sum(dim=1) == 0).sum()))
+    return counts
+
+
+def _raise_for_counts(counts, tensors: dict) -> None:
+    for (name, t), bad in zip(tensors.items(), counts[:5]):
+        if bad:
+            raise InputError(f"{name} must be finite, found {bad} non-finite entries in {_shape(t)}")
+    if counts[5]:
+        raise InputError(f"scales must be >= 0, found {counts[5]} negative entries")
+    if counts[6]:
+        raise InputError(f"opacities must lie in [0, 1], found {counts[6]} outside")
+    if counts[7]:
+        raise InputError(f"quats must have a non-zero norm, found {counts[7]} zero")
 
 
 def _camera(cam_from_world, K) -> tuple[np.ndarray, np.ndarray]:
@@ -171,18 +181,20 @@ def rasterize(
             raise InputError(f"{name} must be on the device of means ({means.device}), got {t.device}")
         ts[name] = t
     quats, scales, opacities, values = ts["quats"], ts["scales"], ts["opacities"], ts["values"]
-    for name, t in (("means", means), *ts.items()):
-        _check_finite(name, t)
-    with torch.no_grad():
-        if n and not bool((scales >= 0).all()):
-            raise InputError(f"scales must be >= 0, found {int((scales < 0).sum())} negative entries")
-        if n and not bool(((opacities >= 0) & (opacities <= 1)).all()):
-            bad = int(((opacities < 0) | (opacities > 1)).sum())
-            raise InputError(f"opacities must lie in [0, 1], found {bad} outside")
-        if n and not bool((quats.square().sum(dim=1) > 0).all()):
-            raise InputError(
-                f"quats must have a non-zero norm, found {int((quats.square().sum(1) == 0).sum())} zero"
-            )
+    if backend == "cpp":
+        from h2g_points.render import _wrapper
+
+        if means.device.type != "cpu":
+            raise InputError(f"backend='cpp' needs CPU tensors, got means on {means.device}")
+        means, quats, scales, opacities, values = (
+            t.contiguous() for t in (means, quats, scales, opacities, values)
+        )
+        counts = _wrapper.check_splats(means, quats, scales, opacities, values)
+    else:
+        counts = _check_numbers_torch(means, quats, scales, opacities, values)
+    _raise_for_counts(
+        counts, {"means": means, "quats": quats, "scales": scales, "opacities": opacities, "values": values}
+    )
     vm, k = _camera(cam_from_world, K)
     width = _int("width", width, 1)
     height = _int("height", height, 1)
@@ -196,7 +208,8 @@ def rasterize(
             raise InputError(
                 f"background must be [C] with C={n_ch} matching values, got {_shape(background)}"
             )
-        _check_finite("background", background)
+        if not bool(torch.isfinite(background).all()):
+            raise InputError(f"background must be finite, got {background.tolist()}")
         background = background.to(dtype=dtype, device=means.device)
 
     if backend == "torch":
@@ -206,22 +219,8 @@ def rasterize(
             means, quats, scales, opacities, values, cam, top_k=top_k
         )
     else:
-        from h2g_points.render import _wrapper
-
-        if means.device.type != "cpu":
-            raise InputError(f"backend='cpp' needs CPU tensors, got means on {means.device}")
         color, t_final, depth_sum, ids, weights = _wrapper.rasterize_cpp(
-            means.contiguous(),
-            quats.contiguous(),
-            scales.contiguous(),
-            opacities.contiguous(),
-            values.contiguous(),
-            vm,
-            k,
-            width,
-            height,
-            float(near),
-            top_k,
+            means, quats, scales, opacities, values, vm, k, width, height, float(near), top_k
         )
 
     alpha = 1 - t_final

@@ -129,6 +129,13 @@ class _RasterizeFn(torch.autograd.Function):
         return g_means, g_quats, g_scales, g_opac, g_values, None, None, None, None, None, None, None
 
 
+def check_splats(means, quats, scales, opacities, values) -> list[int]:
+    """One C++ pass over the inputs: non-finite counts of the five arrays, negative scales, opacities
+    outside [0, 1], zero-norm quaternions (contiguous CPU tensors of one dtype)."""
+    core = load_core()
+    return core.check_splats(_np(means), _np(quats), _np(scales), _np(opacities), _np(values)).tolist()
+
+
 def rasterize_cpp(means, quats, scales, opacities, values, vm, k, width, height, near, top_k):
     """Contiguous CPU tensors of one float dtype in; ``color, t_final, depth_sum, ids, weights`` out."""
     load_core()

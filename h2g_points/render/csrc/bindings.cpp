@@ -39,6 +39,24 @@ Camera camera(const Arr<double>& vm, const Arr<double>& K, int width, int height
 }
 
 template <typename T>
+py::array_t<int64_t> check_splats_py(const Arr<T>& means, const Arr<T>& quats, const Arr<T>& scales,
+                                     const Arr<T>& opacities, const Arr<T>& values) {
+    const py::ssize_t n = means.shape(0);
+    check(means, {n, 3}, "means");
+    check(quats, {n, 4}, "quats");
+    check(scales, {n, 3}, "scales");
+    check(opacities, {n}, "opacities");
+    check(values, {n, -1}, "values");
+    py::array_t<int64_t> counts(8);
+    {
+        py::gil_scoped_release nogil;
+        check_splats<T>(n, int(values.shape(1)), means.data(), quats.data(), scales.data(), opacities.data(),
+                        values.data(), counts.mutable_data());
+    }
+    return counts;
+}
+
+template <typename T>
 py::tuple project_fwd_py(const Arr<T>& means, const Arr<T>& quats, const Arr<T>& scales, const Arr<double>& vm,
                          const Arr<double>& K, int width, int height, double near, int threads) {
     const py::ssize_t n = means.shape(0);
@@ -161,6 +179,10 @@ py::tuple rasterize_bwd_py(const Arr<T>& mean2d, const Arr<T>& conic, const Arr<
 
 template <typename T>
 void define(py::module_& m) {
+    m.def("check_splats", &check_splats_py<T>, py::arg("means").noconvert(), py::arg("quats").noconvert(),
+          py::arg("scales").noconvert(), py::arg("opacities").noconvert(), py::arg("values").noconvert(),
+          "-> int64 [8]: non-finite counts of means, quats, scales, opacities, values; negative scales; "
+          "opacities outside [0, 1]; zero-norm quats");
     m.def("project_fwd", &project_fwd_py<T>, py::arg("means").noconvert(), py::arg("quats").noconvert(),
           py::arg("scales").noconvert(), py::arg("cam_from_world"), py::arg("K"), py::arg("width"),
           py::arg("height"), py::arg("near"), py::arg("threads"),

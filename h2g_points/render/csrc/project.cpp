@@ -296,6 +296,34 @@ void project_bwd(int64_t n, const T* means, const T* quats, const T* scales, con
     }
 }
 
+template <typename T>
+void check_splats(int64_t n, int channels, const T* means, const T* quats, const T* scales, const T* opacities,
+                  const T* values, int64_t counts[8]) {
+    // x - x == 0 exactly when x is finite (NaN and inf give NaN); written to vectorise
+    auto nonfinite = [](const T* a, int64_t m) {
+        int64_t bad = 0;
+        for (int64_t i = 0; i < m; ++i) bad += !(a[i] - a[i] == T(0));
+        return bad;
+    };
+    counts[0] = nonfinite(means, 3 * n);
+    counts[1] = nonfinite(quats, 4 * n);
+    counts[2] = nonfinite(scales, 3 * n);
+    counts[3] = nonfinite(opacities, n);
+    counts[4] = nonfinite(values, n * channels);
+    int64_t neg = 0, out = 0, zero = 0;
+    for (int64_t i = 0; i < 3 * n; ++i) neg += scales[i] < T(0);
+    for (int64_t i = 0; i < n; ++i) out += (opacities[i] < T(0)) | (opacities[i] > T(1));
+    for (int64_t i = 0; i < n; ++i) {
+        const T* q = quats + 4 * i;
+        zero += (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]) == T(0);
+    }
+    counts[5] = neg, counts[6] = out, counts[7] = zero;
+}
+
+template void check_splats<float>(int64_t, int, const float*, const float*, const float*, const float*,
+                                  const float*, int64_t*);
+template void check_splats<double>(int64_t, int, const double*, const double*, const double*, const double*,
+                                   const double*, int64_t*);
 template void project_fwd<float>(int64_t, const float*, const float*, const float*, const Camera&, float*,
                                  float*, float*, int32_t*, int);
 template void project_fwd<double>(int64_t, const double*, const double*, const double*, const Camera&,

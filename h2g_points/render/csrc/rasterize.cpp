@@ -78,11 +78,11 @@ struct Packed {  // one splat as the compositing loops read it
     T half_h;    // rows farther than this from y cannot reach sigma <= thr
 };
 
-// Every splat's packed record (computed once per call, gathered per tile).
+// Every splat's packed record, computed once per call and gathered per tile. Called inside the
+// kernel's parallel region: the loop is shared among its threads (ends with a barrier).
 template <typename T>
-std::vector<Packed<T>> pack_all(const RasterIn<T>& in, int threads) {
-    std::vector<Packed<T>> out(size_t(in.n));
-#pragma omp parallel for schedule(static) num_threads(threads)
+void pack_all(const RasterIn<T>& in, std::vector<Packed<T>>& out) {
+#pragma omp for schedule(static)
     for (int64_t g = 0; g < in.n; ++g) {
         Packed<T>& s = out[g];
         s.x = in.mean2d[2 * g], s.y = in.mean2d[2 * g + 1];
@@ -102,7 +102,6 @@ std::vector<Packed<T>> pack_all(const RasterIn<T>& in, int threads) {
             s.half_h = T(-1);
         }
     }
-    return out;
 }
 
 // A tile's splats in depth order, and for each of its rows the list of those that can reach it.
@@ -240,10 +239,11 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
     const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
     const int n_tiles = tiles_x * tiles_y;
     const T* __restrict values = in.values;
-    const std::vector<Packed<T>> packed = pack_all(in, threads);
+    std::vector<Packed<T>> packed(size_t(in.n));
     const V lanes = lane_offsets<T>();
 #pragma omp parallel num_threads(threads)
     {
+        pack_all(in, packed);
         TileLists<T> tl;
         std::vector<V> dyn_acc(CC > 0 || deferred ? 0 : C);
         std::vector<V> ev_w;
@@ -282,37 +282,35 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
                     M last = M{};
                     int cnt[L] = {0};
                     int nev = 0;
+                    // Branch-free over the row's list: lanes that do not take part get alpha = 0, which
+                    // leaves T exactly unchanged (T * (1 - 0) = T) and adds zero weight.
                     for (int k = 0; k < nrow; ++k) {
                         const int j = rows[k];
                         const T dy = s[j].y - fy;
                         const V dx = s[j].x - fx;
                         const V sigma = T(0.5) * (s[j].a * dx * dx + s[j].c * dy * dy) + s[j].b * dx * dy;
-                        M ok = (sigma >= T(0)) & (sigma <= s[j].thr) & ~done;
                         const V sg = sigma < T(8) ? sigma : V{} + T(8);
                         const V raw = s[j].op * vexp(-sg);
-                        const V alpha = raw < T(ALPHA_MAX) ? raw : V{} + T(ALPHA_MAX);
-                        ok &= alpha >= T(ALPHA_MIN);
+                        const V clamped = raw < T(ALPHA_MAX) ? raw : V{} + T(ALPHA_MAX);
+                        const M ok = (sigma >= T(0)) & (sigma <= s[j].thr) & (clamped >= T(ALPHA_MIN)) & ~done;
+                        const V alpha = ok ? clamped : V{};
                         const V next = tr * (T(1) - alpha);
-                        const M term = ok & (next <= T(T_MIN));
-                        ok &= ~term;
-                        if (any(ok)) {
-                            H2G_COUNT(2);
-                            const V w = ok ? alpha * tr : V{};
-                            tr = ok ? next : tr;
-                            last = ok ? M{} + I(j + 1) : last;
-                            dacc += w * s[j].z;
-                            if (deferred) {
-                                ev_w[nev] = w;
-                                ev_id[nev] = j;
-                                ++nev;
-                            } else {
-                                const T* __restrict v = values + int64_t(sid[j]) * C;
-                                for (int c = 0; c < C; ++c) acc[c] += w * v[c];
-                            }
-                            if (top_k) {
-                                for (int l = 0; l < L; ++l)
-                                    if (ok[l]) topk_insert(&tw[l * kk], &ti[l * kk], cnt[l], top_k, w[l], sid[j]);
-                            }
+                        const M term = next <= T(T_MIN);  // only lanes with alpha > 0 can reach it
+                        const V w = term ? V{} : alpha * tr;
+                        tr = term ? tr : next;
+                        last = (ok & ~term) ? M{} + I(j + 1) : last;
+                        dacc += w * s[j].z;
+                        if (deferred) {
+                            ev_w[nev] = w;
+                            ev_id[nev] = j;
+                            ++nev;
+                        } else {
+                            const T* __restrict v = values + int64_t(sid[j]) * C;
+                            for (int c = 0; c < C; ++c) acc[c] += w * v[c];
+                        }
+                        if (top_k) {
+                            for (int l = 0; l < L; ++l)
+                                if (w[l] > T(0)) topk_insert(&tw[l * kk], &ti[l * kk], cnt[l], top_k, w[l], sid[j]);
                         }
                         if (any(term)) {
                             done |= term;
@@ -375,7 +373,7 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
     const int64_t n = in.n;
     const T* __restrict values = in.values;
     threads = std::max(1, std::min(threads, n_tiles));
-    const std::vector<Packed<T>> packed = pack_all(in, threads);
+    std::vector<Packed<T>> packed(size_t(in.n));
     const V lanes = lane_offsets<T>();
     std::vector<std::vector<T>> geo_bufs, val_bufs;
     int team = 1;
@@ -393,7 +391,7 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
         geo_bufs[tid].assign(size_t(n) * GEO, T(0));
         if (tid > 0) val_bufs[tid].assign(size_t(n) * C, T(0));
         if (tid == 0) std::fill(v_values, v_values + n * C, T(0));
-#pragma omp barrier
+        pack_all(in, packed);  // ends with a barrier
         T* __restrict geo = geo_bufs[tid].data();
         T* __restrict gval = tid > 0 ? val_bufs[tid].data() : v_values;
         TileLists<T> tl;
@@ -451,17 +449,18 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
                         const T dy = s[j].y - fy;
                         const V dx = s[j].x - fx;
                         const V sigma = T(0.5) * (s[j].a * dx * dx + s[j].c * dy * dy) + s[j].b * dx * dy;
-                        M ok = (sigma >= T(0)) & (sigma <= s[j].thr) & (M{} + I(j) < last);
-                        if (!any(ok)) continue;
+                        // branch-free: lanes that do not take part get alpha = 0 (T, and the recurrences,
+                        // stay exactly as they are; the weight and the masked cotangents are 0)
                         const V sg = sigma < T(8) ? sigma : V{} + T(8);
                         const V ex = vexp(-sg);
                         const V raw = s[j].op * ex;
-                        const V alpha = raw < T(ALPHA_MAX) ? raw : V{} + T(ALPHA_MAX);
-                        ok &= alpha >= T(ALPHA_MIN);
-                        if (!any(ok)) continue;
+                        const V clamped = raw < T(ALPHA_MAX) ? raw : V{} + T(ALPHA_MAX);
+                        const M ok = (sigma >= T(0)) & (sigma <= s[j].thr) & (M{} + I(j) < last) &
+                                     (clamped >= T(ALPHA_MIN));
+                        const V alpha = ok ? clamped : V{};
                         const V ra = T(1) / (T(1) - alpha);
                         const V tb = tr * ra;  // transmittance in front of splat j
-                        const V w = ok ? alpha * tb : V{};
+                        const V w = alpha * tb;
                         const T* __restrict v = values + int64_t(tl.sid[j]) * C;
                         V* __restrict ta = &tacc[size_t(j) * stride];
                         if (!touched[j]) {  // zeroed on first use
@@ -509,9 +508,9 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
                         }
                         const T z = s[j].z;
                         const V v_alpha = tb * (g - grec) + tb * dD * (z - drec) - dTt * ra;
-                        grec = ok ? alpha * g + (T(1) - alpha) * grec : grec;
-                        drec = ok ? alpha * z + (T(1) - alpha) * drec : drec;
-                        tr = ok ? tb : tr;
+                        grec = alpha * g + (T(1) - alpha) * grec;
+                        drec = alpha * z + (T(1) - alpha) * drec;
+                        tr = tb;
                         const M unclamped = ok & (raw <= T(ALPHA_MAX));  // the clamp passes no gradient
                         const V vo = unclamped ? v_alpha * ex : V{};
                         const V vs = unclamped ? -v_alpha * alpha : V{};  // d alpha / d sigma = -alpha
@@ -585,33 +584,39 @@ void bin_tiles(int64_t n, const T* depth, const int32_t* rect, int tiles_x, int 
     const int64_t nv = int64_t(vis.size());
     const int parts = int(std::max<int64_t>(1, std::min<int64_t>(threads, nv / 4096 + 1)));
     std::vector<std::vector<int64_t>> counts(parts, std::vector<int64_t>(n_tiles, 0));
-#pragma omp parallel for schedule(static, 1) num_threads(parts)
-    for (int p = 0; p < parts; ++p) {
-        int64_t* cnt = counts[p].data();
-        for (int64_t q = nv * p / parts; q < nv * (p + 1) / parts; ++q) {
-            const int32_t* r = rect + 4 * int64_t(vis[q]);
-            for (int y = r[1]; y < r[3]; ++y)
-                for (int x = r[0]; x < r[2]; ++x) ++cnt[y * tiles_x + x];
-        }
-    }
     offsets.assign(size_t(n_tiles) + 1, 0);
-    for (int t = 0; t < n_tiles; ++t) {
-        int64_t run = offsets[t];
+#pragma omp parallel num_threads(parts)
+    {
+#pragma omp for schedule(static, 1)
         for (int p = 0; p < parts; ++p) {
-            const int64_t c = counts[p][t];
-            counts[p][t] = run;  // becomes the write cursor of part p in tile t
-            run += c;
+            int64_t* cnt = counts[p].data();
+            for (int64_t q = nv * p / parts; q < nv * (p + 1) / parts; ++q) {
+                const int32_t* r = rect + 4 * int64_t(vis[q]);
+                for (int y = r[1]; y < r[3]; ++y)
+                    for (int x = r[0]; x < r[2]; ++x) ++cnt[y * tiles_x + x];
+            }
         }
-        offsets[t + 1] = run;
-    }
-    ids.resize(size_t(offsets[n_tiles]));
-#pragma omp parallel for schedule(static, 1) num_threads(parts)
-    for (int p = 0; p < parts; ++p) {
-        int64_t* cur = counts[p].data();
-        for (int64_t q = nv * p / parts; q < nv * (p + 1) / parts; ++q) {
-            const int32_t* r = rect + 4 * int64_t(vis[q]);
-            for (int y = r[1]; y < r[3]; ++y)
-                for (int x = r[0]; x < r[2]; ++x) ids[cur[y * tiles_x + x]++] = vis[q];
+#pragma omp single
+        {
+            for (int t = 0; t < n_tiles; ++t) {
+                int64_t run = offsets[t];
+                for (int p = 0; p < parts; ++p) {
+                    const int64_t c = counts[p][t];
+                    counts[p][t] = run;  // becomes the write cursor of part p in tile t
+                    run += c;
+                }
+                offsets[t + 1] = run;
+            }
+            ids.resize(size_t(offsets[n_tiles]));
+        }  // implicit barrier
+#pragma omp for schedule(static, 1)
+        for (int p = 0; p < parts; ++p) {
+            int64_t* cur = counts[p].data();
+            for (int64_t q = nv * p / parts; q < nv * (p + 1) / parts; ++q) {
+                const int32_t* r = rect + 4 * int64_t(vis[q]);
+                for (int y = r[1]; y < r[3]; ++y)
+                    for (int x = r[0]; x < r[2]; ++x) ids[cur[y * tiles_x + x]++] = vis[q];
+            }
         }
     }
 }

@@ -37,6 +37,12 @@ struct Camera {
 Camera make_camera(const double* cam_from_world /*[4,4]*/, const double* K /*[3,3]*/, int width,
                    int height, double near);
 
+// Input checks in one pass: counts[0..4] non-finite entries of means, quats, scales, opacities, values;
+// counts[5] negative scales, counts[6] opacities outside [0, 1], counts[7] quaternions of zero norm.
+template <typename T>
+void check_splats(int64_t n, int channels, const T* means, const T* quats, const T* scales, const T* opacities,
+                  const T* values, int64_t counts[8]);
+
 // means [N,3], quats [N,4] (w,x,y,z, any norm > 0), scales [N,3]
 // -> mean2d [N,2], conic [N,3] (A,B,C of the inverse 2D covariance), depth [N] (camera z),
 //    rect [N,4] int32 tile rectangle x0,y0,x1,y1 (exclusive ends; all zero when culled)

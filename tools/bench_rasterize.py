@@ -1,0 +1,298 @@
+"""Benchmark the splat rasteriser (issue 3): prints JSON and writes the "rasterize" section of BENCHMARKS.md.
+
+    .venv/bin/python tools/bench_rasterize.py            # full run (a few minutes on 2 cores)
+    .venv/bin/python tools/bench_rasterize.py --quick    # fewer repeats, no 800x600 torch reference
+
+Workloads:
+  * standard: 256x256, about 30 contributing splats per pixel (measured and reported), C = 3, 32, 256,
+    forward and forward+backward, cpp backend at 1 and 2 threads and the torch reference;
+  * 800x600 with 1e5 splats (C = 3 and 32), and its forward-only top-k path (values [N, 1], K = 16) as the
+    grouping stage calls it;
+  * projection of 1e6 splats (the core's project_fwd, and the torch reference's projection), next to a
+    plain memory copy of the same number of bytes (projection streams 80 bytes per splat).
+Times are medians of repeats (min in brackets); the machine is shared, so the load average before and
+after is recorded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from benchmarks_md import machine_line, update_section  # noqa: E402
+
+from h2g_points.render import _torch_impl, _wrapper, rasterize  # noqa: E402
+
+
+def loadavg() -> list[float]:
+    try:
+        return [float(x) for x in Path("/proc/loadavg").read_text().split()[:3]]
+    except OSError:  # pragma: no cover
+        return []
+
+
+def scene(n: int, width: int, height: int, channels: int, seed: int = 0, scale: float = 0.03):
+    """Splats spread uniformly through the view frustum at depths 2..6 (float32)."""
+    g = np.random.default_rng(seed)
+    f = 0.8 * width
+    K = np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1]])
+    z = g.uniform(2, 6, n)
+    x = (g.uniform(-0.55, 0.55, n) * width / f) * z
+    y = (g.uniform(-0.55, 0.55, n) * height / f) * z
+    means = np.stack([x, y, z], 1)
+    quats = g.normal(size=(n, 4))
+    scales = scale * np.exp(0.3 * g.normal(size=(n, 3)))
+    opac = g.uniform(0.05, 0.5, n)
+    values = g.uniform(0, 1, (n, channels))
+    tensors = [torch.tensor(a, dtype=torch.float32) for a in (means, quats, scales, opac, values)]
+    return tensors, (np.eye(4), K, width, height)
+
+
+def timeit(fn, repeats: int, warmup: int = 1) -> tuple[float, float]:
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts) * 1e3), float(np.min(ts) * 1e3)
+
+
+def render_fns(tensors, cam, backend: str):
+    leaves = [t.clone().requires_grad_(True) for t in tensors]
+    h, w = cam[3], cam[2]
+    g = torch.Generator().manual_seed(0)
+    cv = torch.randn(h, w, tensors[4].shape[1], generator=g)
+    ca = torch.randn(h, w, generator=g)
+
+    def fwd():
+        return rasterize(*leaves, *cam, backend=backend)
+
+    def fwd_bwd():
+        out = rasterize(*leaves, *cam, backend=backend)
+        ((out.values * cv).sum() + (out.alpha * ca).sum()).backward()
+        for t in leaves:
+            t.grad = None
+
+    return fwd, fwd_bwd
+
+
+def contributors(tensors, cam) -> float:
+    with torch.no_grad():
+        out = rasterize(*tensors, *cam, top_k=512)
+    return float((out.ids >= 0).sum(-1).float().mean())
+
+
+def with_threads(n: int, fn):
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        return fn()
+    finally:
+        torch.set_num_threads(before)
+
+
+def bench_standard(args) -> list[dict]:
+    rows = []
+    for channels in (3, 32, 256):
+        tensors, cam = scene(args.n_standard, 256, 256, channels)
+        contrib = contributors(tensors, cam)
+        for backend, threads in (("cpp", 1), ("cpp", 2), ("torch", 2)):
+            reps = args.repeats if backend == "cpp" else args.torch_repeats
+            fwd, fwd_bwd = render_fns(tensors, cam, backend)
+            f_med, f_min = with_threads(threads, lambda fwd=fwd, reps=reps: timeit(fwd, reps))
+            fb_med, fb_min = with_threads(threads, lambda fb=fwd_bwd, reps=reps: timeit(fb, reps))
+            row = dict(
+                workload="256x256",
+                n=args.n_standard,
+                channels=channels,
+                contributors_per_pixel=round(contrib, 1),
+                backend=backend,
+                threads=threads,
+                fwd_ms=round(f_med, 2),
+                fwd_min_ms=round(f_min, 2),
+                fwd_bwd_ms=round(fb_med, 2),
+                fwd_bwd_min_ms=round(fb_min, 2),
+            )
+            rows.append(row)
+            print(json.dumps(row), file=sys.stderr)
+    return rows
+
+
+def bench_large(args) -> list[dict]:
+    rows = []
+    for channels in (3, 32):
+        tensors, cam = scene(100_000, 800, 600, channels, seed=1, scale=0.01)
+        contrib = contributors(tensors, cam)
+        runs = [("cpp", 2)] + ([("torch", 2)] if not args.quick and channels == 3 else [])
+        for backend, threads in runs:
+            reps = args.repeats if backend == "cpp" else args.torch_repeats
+            fwd, fwd_bwd = render_fns(tensors, cam, backend)
+            f_med, f_min = with_threads(threads, lambda fwd=fwd, reps=reps: timeit(fwd, reps))
+            fb_med, fb_min = with_threads(threads, lambda fb=fwd_bwd, reps=reps: timeit(fb, reps))
+            row = dict(
+                workload="800x600",
+                n=100_000,
+                channels=channels,
+                contributors_per_pixel=round(contrib, 1),
+                backend=backend,
+                threads=threads,
+                fwd_ms=round(f_med, 2),
+                fwd_min_ms=round(f_min, 2),
+                fwd_bwd_ms=round(fb_med, 2),
+                fwd_bwd_min_ms=round(fb_min, 2),
+            )
+            rows.append(row)
+            print(json.dumps(row), file=sys.stderr)
+    # the grouping stage's forward-only top-k path
+    tensors, cam = scene(100_000, 800, 600, 1, seed=1, scale=0.01)
+
+    def topk():
+        with torch.no_grad():
+            return rasterize(*tensors, *cam, top_k=16)
+
+    med, mn = with_threads(2, lambda: timeit(topk, args.repeats))
+    row = dict(workload="800x600 top_k=16 (no grad)", n=100_000, channels=1, backend="cpp", threads=2)
+    row.update(fwd_ms=round(med, 2), fwd_min_ms=round(mn, 2))
+    rows.append(row)
+    print(json.dumps(row), file=sys.stderr)
+    return rows
+
+
+def bench_projection(args) -> list[dict]:
+    n = 1_000_000
+    tensors, cam = scene(n, 800, 600, 1, seed=2, scale=0.01)
+    core = _wrapper.load_core()
+    m, q, s = (t.numpy() for t in tensors[:3])
+    vm, K, w, h = cam
+    rows = []
+    for threads in (1, 2):
+        med, mn = timeit(lambda th=threads: core.project_fwd(m, q, s, vm, K, w, h, 0.01, th), args.repeats)
+        rows.append(
+            dict(
+                workload="project 1e6", backend="cpp", threads=threads, ms=round(med, 2), min_ms=round(mn, 2)
+            )
+        )
+    ref_cam = _torch_impl.make_camera(vm, K, w, h, 0.01, torch.float32)
+    with torch.no_grad():
+        med, mn = with_threads(
+            2, lambda: timeit(lambda: _torch_impl.project(*tensors[:3], ref_cam), args.torch_repeats)
+        )
+    rows.append(
+        dict(workload="project 1e6", backend="torch", threads=2, ms=round(med, 2), min_ms=round(mn, 2))
+    )
+    # memory traffic reference: read 40 and write 40 bytes per splat
+    src = np.ones(n * 10, dtype=np.float32)
+
+    def copy():
+        dst = np.empty_like(src)
+        np.copyto(dst, src)
+
+    med, mn = timeit(copy, args.repeats)
+    rows.append(
+        dict(
+            workload="copy 80 MB (40 MB in, 40 MB out)",
+            backend="numpy",
+            threads=1,
+            ms=round(med, 2),
+            min_ms=round(mn, 2),
+        )
+    )
+    for r in rows:
+        print(json.dumps(r), file=sys.stderr)
+    return rows
+
+
+def markdown(result: dict) -> str:
+    std = result["standard"]
+    lines = [
+        "## rasterize",
+        "",
+        f"Command: `{result['command']}`  ",
+        f"Machine: {result['machine']}  ",
+        f"When: {result['when']}; load average before {result['load_before']}, after {result['load_after']} "
+        "(the 2 cores are shared with other work: figures are medians of repeats, min in brackets).",
+        "",
+        f"Standard workload: 256x256, N = {std[0]['n']} splats, float32, about "
+        f"{std[0]['contributors_per_pixel']} contributing splats per pixel; ms per call.",
+        "",
+        "| C | backend | threads | forward ms | forward+backward ms |",
+        "|---|---|---|---|---|",
+    ]
+    for r in std:
+        lines.append(
+            f"| {r['channels']} | {r['backend']} | {r['threads']} | {r['fwd_ms']} ({r['fwd_min_ms']}) "
+            f"| {r['fwd_bwd_ms']} ({r['fwd_bwd_min_ms']}) |"
+        )
+    lines += ["", "Speed-up of cpp (2 threads) over the torch reference:", ""]
+    for c in (3, 32, 256):
+        cpp = next(r for r in std if r["channels"] == c and r["backend"] == "cpp" and r["threads"] == 2)
+        ref = next(r for r in std if r["channels"] == c and r["backend"] == "torch")
+        lines.append(
+            f"- C = {c}: forward {ref['fwd_ms'] / cpp['fwd_ms']:.0f}x, "
+            f"forward+backward {ref['fwd_bwd_ms'] / cpp['fwd_bwd_ms']:.0f}x"
+        )
+    lines += [
+        "",
+        "800x600, N = 1e5 splats (float32):",
+        "",
+        "| workload | C | contributors/px | backend | threads | forward ms | forward+backward ms |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in result["large"]:
+        fb = f"{r['fwd_bwd_ms']} ({r['fwd_bwd_min_ms']})" if "fwd_bwd_ms" in r else "-"
+        lines.append(
+            f"| {r['workload']} | {r['channels']} | {r.get('contributors_per_pixel', '-')} | {r['backend']} "
+            f"| {r['threads']} | {r['fwd_ms']} ({r['fwd_min_ms']}) | {fb} |"
+        )
+    lines += [
+        "",
+        "Projection (EWA, tile footprints) of 1e6 splats, float32:",
+        "",
+        "| what | threads | ms |",
+        "|---|---|---|",
+    ]
+    for r in result["projection"]:
+        lines.append(f"| {r['workload']} ({r['backend']}) | {r['threads']} | {r['ms']} ({r['min_ms']}) |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--repeats", type=int, default=15, help="repeats of each cpp measurement (median)")
+    p.add_argument("--torch-repeats", type=int, default=3, help="repeats of each torch-reference measurement")
+    p.add_argument("--n-standard", type=int, default=22_000, help="splats in the 256x256 workload")
+    p.add_argument("--quick", action="store_true", help="5 repeats, no 800x600 torch reference")
+    p.add_argument("--no-write", action="store_true", help="print JSON only, leave BENCHMARKS.md alone")
+    args = p.parse_args(argv)
+    if args.quick:
+        args.repeats, args.torch_repeats = 5, 1
+    _wrapper.load_core()
+    os.environ.setdefault("H2G_PROGRESS", "0")
+    result = dict(
+        command="python tools/bench_rasterize.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        machine=machine_line(),
+        when=time.strftime("%Y-%m-%d %H:%M"),
+        load_before=loadavg(),
+    )
+    result["standard"] = bench_standard(args)
+    result["large"] = bench_large(args)
+    result["projection"] = bench_projection(args)
+    result["load_after"] = loadavg()
+    print(json.dumps(result, indent=2))
+    if not args.no_write:
+        update_section("rasterize", markdown(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
