@@ -2,11 +2,13 @@
 // Mirrors bin_tiles() and rasterize() in h2g_points/render/_torch_impl.py.
 //
 // Work is split by 16x16 tiles (OpenMP dynamic schedule). A tile gathers its splats (depth order) into
-// a small array; each row of the tile is then processed in SIMD groups of L pixels (16 floats or 8
-// doubles) that walk the list together, skipping splats whose ellipse cannot reach the row. The forward
-// stores the final transmittance and the number of list entries up to the last contributor; the
-// backward walks the same list back to front from there, recomputing alpha and recovering T by
-// division (as gsplat does). Gradients go to per-thread buffers summed at the end (no atomics).
+// a small array and, for each of its rows, the list of splats whose ellipse can reach that row; each row
+// is processed in SIMD groups of L pixels (16 floats or 8 doubles) that walk the row's list together.
+// The forward stores the final transmittance and the number of list entries up to the last contributor.
+// The backward recomputes the group's forward with the same step function (so the same decisions and
+// the exact T, no division), then walks the group's events back to front with suffix recurrences.
+// Gradients go to per-tile lane-vector accumulators and per-thread buffers summed at the end (no atomics).
+
 #include <algorithm>
 #include <cmath>
 #include <cstring>
@@ -113,7 +115,10 @@ struct TileLists {
     std::vector<int32_t> row_idx;
     std::vector<int8_t> r0, r1;
 
-    void gather(const RasterIn<T>& in, const std::vector<Packed<T>>& packed, int tile, int ty) {
+    // rows of the [N, C] arrays in `pf` (up to 2, may be null) are prefetched for the tile's splats: their
+    // first touch is a random access that otherwise stalls on the last-level cache
+    void gather(const RasterIn<T>& in, const std::vector<Packed<T>>& packed, int tile, int ty,
+                const T* pf0 = nullptr, const T* pf1 = nullptr) {
         const int64_t b = in.offsets[tile], m = in.offsets[tile + 1] - b;
         sp.resize(size_t(m));
         sid.resize(size_t(m));
@@ -122,10 +127,16 @@ struct TileLists {
         int diff[TILE + 1] = {0};
         const T top = T(ty * TILE) + T(0.5);  // centre of the tile's first row
         for (int64_t j = 0; j < m; ++j) {
+            if (j + 16 < m) __builtin_prefetch(&packed[in.ids[b + j + 16]]);
             const int32_t g = in.ids[b + j];
             const Packed<T>& s = packed[g];
             sp[j] = s;
             sid[j] = g;
+            const size_t row = size_t(in.channels) * sizeof(T);
+            for (size_t off = 0; pf0 && off < row; off += 64)
+                __builtin_prefetch(reinterpret_cast<const char*>(pf0 + int64_t(g) * in.channels) + off);
+            for (size_t off = 0; pf1 && off < row; off += 64)
+                __builtin_prefetch(reinterpret_cast<const char*>(pf1 + int64_t(g) * in.channels) + off, 1);
             // rows iy with |s.y - (top + iy)| <= half_h (an empty range when e < a)
             const T lo = std::ceil(s.y - s.half_h - top), hi = std::floor(s.y + s.half_h - top);
             const int a = lo > T(0) ? (lo < T(TILE) ? int(lo) : TILE) : 0;
@@ -221,6 +232,44 @@ inline void gather_axpy4(int nev, const typename Simd<T>::V* __restrict ew, cons
     }
 }
 
+// One front-to-back step of a SIMD group over splat s: the single definition of the cut-offs, shared by
+// the forward and by the backward's recomputation. Lanes that do not take part (done, sigma < 0, sigma
+// beyond the threshold, alpha < ALPHA_MIN, or the terminating splat) get alpha = 0, which leaves T
+// exactly unchanged and adds zero weight.
+template <typename T>
+struct Step {
+    typename Simd<T>::V alpha;  // effective alpha (0 where the lane does not take this splat)
+    typename Simd<T>::V ex;     // exp(-sigma)
+    typename Simd<T>::V tb;     // transmittance in front of the splat
+    typename Simd<T>::M take;   // the lane composites this splat
+    typename Simd<T>::M term;   // the lane stops here (this splat excluded)
+    typename Simd<T>::M free;   // take and alpha not clamped (the clamp passes no gradient)
+};
+
+template <typename T>
+inline Step<T> composite_step(const Packed<T>& s, T fy, const typename Simd<T>::V& fx, typename Simd<T>::V& tr,
+                              const typename Simd<T>::M& done) {
+    using V = typename Simd<T>::V;
+    Step<T> o;
+    const T dy = s.y - fy;
+    const V dx = s.x - fx;
+    const V sigma = T(0.5) * (s.a * dx * dx + s.c * dy * dy) + s.b * dx * dy;
+    const V sg = sigma < T(8) ? sigma : V{} + T(8);
+    o.ex = vexp(-sg);
+    const V raw = s.op * o.ex;
+    const V clamped = raw < T(ALPHA_MAX) ? raw : V{} + T(ALPHA_MAX);
+    const auto ok = (sigma >= T(0)) & (sigma <= s.thr) & (clamped >= T(ALPHA_MIN)) & ~done;
+    const V alpha = ok ? clamped : V{};
+    const V next = tr * (T(1) - alpha);
+    o.term = next <= T(T_MIN);  // only lanes with alpha > 0 can reach it
+    o.take = ok & ~o.term;
+    o.alpha = o.term ? V{} : alpha;
+    o.free = o.take & (raw <= T(ALPHA_MAX));
+    o.tb = tr;
+    tr = o.term ? tr : next;
+    return o;
+}
+
 // --------------------------------------------------------------------------------------- forward
 // CC: channels known at compile time (0: any). Small C accumulates channel-major in registers while
 // scanning; larger C records the (splat, weights) events of the group and then sums them pixel by pixel.
@@ -248,22 +297,18 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
         std::vector<V> dyn_acc(CC > 0 || deferred ? 0 : C);
         std::vector<V> ev_w;
         std::vector<int32_t> ev_id;
-        std::vector<T> tvals;  // the tile's value rows, in list order
         const int kk = std::max(top_k, 1);
         std::vector<T> tw(size_t(L) * kk);
         std::vector<int32_t> ti(size_t(L) * kk);
 #pragma omp for schedule(dynamic, 1)
         for (int tile = 0; tile < n_tiles; ++tile) {
             const int ty = tile / tiles_x, tx = tile % tiles_x;
-            tl.gather(in, packed, tile, ty);
+            tl.gather(in, packed, tile, ty, C >= 8 ? values : nullptr);
             const Packed<T>* __restrict s = tl.sp.data();
             const int32_t* __restrict sid = tl.sid.data();
             if (deferred) {
                 ev_w.resize(tl.sp.size());
                 ev_id.resize(tl.sp.size());
-                tvals.resize(tl.sp.size() * size_t(C));
-                for (size_t j = 0; j < tl.sp.size(); ++j)
-                    std::memcpy(&tvals[j * C], values + int64_t(sid[j]) * C, sizeof(T) * C);
             }
             for (int iy = 0; iy < TILE; ++iy) {
                 const int py = ty * TILE + iy;
@@ -282,27 +327,15 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
                     M last = M{};
                     int cnt[L] = {0};
                     int nev = 0;
-                    // Branch-free over the row's list: lanes that do not take part get alpha = 0, which
-                    // leaves T exactly unchanged (T * (1 - 0) = T) and adds zero weight.
-                    for (int k = 0; k < nrow; ++k) {
+                    for (int k = 0; k < nrow; ++k) {  // branch-free over the row's list
                         const int j = rows[k];
-                        const T dy = s[j].y - fy;
-                        const V dx = s[j].x - fx;
-                        const V sigma = T(0.5) * (s[j].a * dx * dx + s[j].c * dy * dy) + s[j].b * dx * dy;
-                        const V sg = sigma < T(8) ? sigma : V{} + T(8);
-                        const V raw = s[j].op * vexp(-sg);
-                        const V clamped = raw < T(ALPHA_MAX) ? raw : V{} + T(ALPHA_MAX);
-                        const M ok = (sigma >= T(0)) & (sigma <= s[j].thr) & (clamped >= T(ALPHA_MIN)) & ~done;
-                        const V alpha = ok ? clamped : V{};
-                        const V next = tr * (T(1) - alpha);
-                        const M term = next <= T(T_MIN);  // only lanes with alpha > 0 can reach it
-                        const V w = term ? V{} : alpha * tr;
-                        tr = term ? tr : next;
-                        last = (ok & ~term) ? M{} + I(j + 1) : last;
+                        const Step<T> st = composite_step(s[j], fy, fx, tr, done);
+                        const V w = st.alpha * st.tb;
+                        last = st.take ? M{} + I(j + 1) : last;
                         dacc += w * s[j].z;
                         if (deferred) {
                             ev_w[nev] = w;
-                            ev_id[nev] = j;
+                            ev_id[nev] = sid[j];
                             ++nev;
                         } else {
                             const T* __restrict v = values + int64_t(sid[j]) * C;
@@ -312,8 +345,8 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
                             for (int l = 0; l < L; ++l)
                                 if (w[l] > T(0)) topk_insert(&tw[l * kk], &ti[l * kk], cnt[l], top_k, w[l], sid[j]);
                         }
-                        if (any(term)) {
-                            done |= term;
+                        if (any(st.term)) {
+                            done |= st.term;
                             if (all(done)) break;
                         }
                     }
@@ -323,7 +356,7 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
                         for (int l0 = 0; l0 < nl; l0 += 4) {
                             T* outs[4];
                             for (int l = 0; l < 4; ++l) outs[l] = color + (pix0 + std::min(l0 + l, nl - 1)) * C;
-                            gather_axpy4<T, NC>(nev, ev_w.data(), ev_id.data(), l0, std::min(4, nl - l0), tvals.data(), C,
+                            gather_axpy4<T, NC>(nev, ev_w.data(), ev_id.data(), l0, std::min(4, nl - l0), values, C,
                                                 outs);
                         }
                     } else {
@@ -354,8 +387,12 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
 constexpr int GEO = 8;   // per-splat gradient slots: mean2d x, y, conic a, b, c, opacity, depth
 constexpr int TGEO = 7;  // per-tile lane-vector accumulators reduced into the GEO slots
 
-// CC: channels known at compile time (0: any). The geometric gradients (and v_values for C <= 8) are
-// accumulated per tile-list entry as lane vectors and reduced once per tile, not once per row.
+// Per SIMD group, in four passes over the group's events (splats of its row list up to the last
+// contributor): (1) recompute the forward front to back with composite_step (exact T, no division),
+// storing alpha, T in front, exp(-sigma); (2) g = <v_color, values_j> for every event, register-blocked;
+// (3) back to front: the alpha cotangent from suffix recurrences, and the geometric gradients as lane
+// vectors per tile entry (reduced once per tile); (4) v_values_j += sum over pixels of w v_color,
+// register-blocked (for C <= 8 this is folded into (3) as lane vectors).
 template <typename T, int CC>
 void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib, const T* v_color,
               const T* v_t_final, const T* v_depth_sum, T* v_mean2d, T* v_conic, T* v_opacity, T* v_values,
@@ -363,10 +400,10 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
     using S = Simd<T>;
     using V = typename S::V;
     using M = typename S::M;
-    using I = typename std::remove_reference<decltype(M{}[0])>::type;
     constexpr int L = S::L;
     const int C = CC > 0 ? CC : in.channels;
     const bool small_c = C <= 8;  // v_values as lane vectors per tile entry
+    constexpr int NV = (CC > 8 && CC % L == 0 && CC / L <= 4) ? CC / L : 0;  // whole vectors per row
     const int W = in.width, H = in.height;
     const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
     const int n_tiles = tiles_x * tiles_y;
@@ -398,8 +435,10 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
         std::vector<V> tacc;                  // [M][TGEO (+ C if small_c)] lane-vector accumulators
         std::vector<uint8_t> touched;         // [M]
         std::vector<V> dcv(C);                // v_color of the group, channel-major
-        std::vector<T> dcrow(size_t(L) * C);  // v_color of the group, pixel-major (0 beyond the image)
-        std::vector<T> dyn_gv(C);
+        std::vector<T> dcrow(size_t(L) * C);  // v_color of the group, pixel-major (zero-padded copy)
+        std::vector<V> e_alpha, e_tb, e_ex, e_g;  // per event of the group
+        std::vector<M> e_free;
+        std::vector<int32_t> e_j;
         const int stride = TGEO + (small_c ? C : 0);
 #pragma omp for schedule(dynamic, 1)
         for (int tile = 0; tile < n_tiles; ++tile) {
@@ -412,25 +451,43 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
                 for (int x0 = tx * TILE; x0 < std::min(W, (tx + 1) * TILE); x0 += L) {
                     const int nl = std::min(L, W - x0);
                     const int64_t pix0 = int64_t(py) * W + x0;
-                    V tfin = V{} + T(1), dT = V{}, dD = V{};
-                    M last = M{};
                     int jmax = 0;
-                    for (int l = 0; l < nl; ++l) {
-                        tfin[l] = t_final[pix0 + l];
-                        dT[l] = v_t_final[pix0 + l];
-                        dD[l] = v_depth_sum[pix0 + l];
-                        last[l] = I(n_contrib[pix0 + l]);
-                        jmax = std::max(jmax, n_contrib[pix0 + l]);
-                    }
+                    for (int l = 0; l < nl; ++l) jmax = std::max(jmax, n_contrib[pix0 + l]);
                     if (jmax == 0) continue;
                     if (!gathered) {
-                        tl.gather(in, packed, tile, ty);
-                        if (tacc.size() < tl.sp.size() * stride) tacc.resize(tl.sp.size() * stride);
-                        touched.assign(tl.sp.size(), 0);
+                        tl.gather(in, packed, tile, ty, C >= 8 ? values : nullptr, small_c ? nullptr : gval);
+                        const size_t m = tl.sp.size();
+                        if (tacc.size() < m * stride) tacc.resize(m * stride);
+                        touched.assign(m, 0);
+                        if (e_alpha.size() < m) {
+                            e_alpha.resize(m), e_tb.resize(m), e_ex.resize(m), e_g.resize(m);
+                            e_free.resize(m), e_j.resize(m);
+                        }
                         gathered = true;
                     }
                     const Packed<T>* __restrict s = tl.sp.data();
-                    const T* __restrict drow = v_color + pix0 * C;  // the group's v_color rows
+                    const int32_t* rows = tl.row_idx.data() + tl.row_off[iy];
+                    const int nrow = tl.row_off[iy + 1] - tl.row_off[iy];
+                    const V fx = lanes + (T(x0) + T(0.5));
+
+                    // (1) forward recomputation, identical to the forward kernel's decisions
+                    V tr = V{} + T(1);
+                    M done = (lanes + T(x0)) >= T(W);
+                    int nev = 0;
+                    for (int k = 0; k < nrow && rows[k] < jmax; ++k) {
+                        const int j = rows[k];
+                        const Step<T> st = composite_step(s[j], fy, fx, tr, done);
+                        e_alpha[nev] = st.alpha, e_tb[nev] = st.tb, e_ex[nev] = st.ex, e_free[nev] = st.free;
+                        e_j[nev] = j;
+                        ++nev;
+                        if (any(st.term)) done |= st.term;
+                    }
+                    if (nev == 0) continue;
+
+                    // the group's cotangents
+                    V dT = V{}, dD = V{};
+                    for (int l = 0; l < nl; ++l) dT[l] = v_t_final[pix0 + l], dD[l] = v_depth_sum[pix0 + l];
+                    const T* __restrict drow = v_color + pix0 * C;  // pixel-major rows of the group
                     if (nl < L) {  // partial group at the image border: zero-padded copy
                         std::memcpy(dcrow.data(), drow, sizeof(T) * size_t(nl) * C);
                         std::fill(dcrow.begin() + size_t(nl) * C, dcrow.end(), T(0));
@@ -438,82 +495,54 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
                     }
                     for (int c = 0; c < C; ++c)
                         for (int l = 0; l < L; ++l) dcv[c][l] = drow[l * C + c];
-                    const V fx = lanes + (T(x0) + T(0.5));
-                    const V dTt = dT * tfin;
-                    V tr = tfin, grec = V{}, drec = V{};
-                    const int32_t* rows = tl.row_idx.data() + tl.row_off[iy];
-                    int k = tl.row_off[iy + 1] - tl.row_off[iy] - 1;
-                    while (k >= 0 && rows[k] >= jmax) --k;
-                    for (; k >= 0; --k) {
-                        const int j = rows[k];
-                        const T dy = s[j].y - fy;
-                        const V dx = s[j].x - fx;
-                        const V sigma = T(0.5) * (s[j].a * dx * dx + s[j].c * dy * dy) + s[j].b * dx * dy;
-                        // branch-free: lanes that do not take part get alpha = 0 (T, and the recurrences,
-                        // stay exactly as they are; the weight and the masked cotangents are 0)
-                        const V sg = sigma < T(8) ? sigma : V{} + T(8);
-                        const V ex = vexp(-sg);
-                        const V raw = s[j].op * ex;
-                        const V clamped = raw < T(ALPHA_MAX) ? raw : V{} + T(ALPHA_MAX);
-                        const M ok = (sigma >= T(0)) & (sigma <= s[j].thr) & (M{} + I(j) < last) &
-                                     (clamped >= T(ALPHA_MIN));
-                        const V alpha = ok ? clamped : V{};
-                        const V ra = T(1) / (T(1) - alpha);
-                        const V tb = tr * ra;  // transmittance in front of splat j
+
+                    // (2) g = <v_color, values_j>, four events at a time
+                    {
+                        int e = 0;
+                        for (; e + 4 <= nev; e += 4) {
+                            const T* v0 = values + int64_t(tl.sid[e_j[e]]) * C;
+                            const T* v1 = values + int64_t(tl.sid[e_j[e + 1]]) * C;
+                            const T* v2 = values + int64_t(tl.sid[e_j[e + 2]]) * C;
+                            const T* v3 = values + int64_t(tl.sid[e_j[e + 3]]) * C;
+                            V g0 = V{}, g1 = V{}, g2 = V{}, g3 = V{};
+                            for (int c = 0; c < C; ++c) {
+                                const V d = dcv[c];
+                                g0 += d * v0[c], g1 += d * v1[c], g2 += d * v2[c], g3 += d * v3[c];
+                            }
+                            e_g[e] = g0, e_g[e + 1] = g1, e_g[e + 2] = g2, e_g[e + 3] = g3;
+                        }
+                        for (; e < nev; ++e) {
+                            const T* v = values + int64_t(tl.sid[e_j[e]]) * C;
+                            V g0 = V{};
+                            for (int c = 0; c < C; ++c) g0 += dcv[c] * v[c];
+                            e_g[e] = g0;
+                        }
+                    }
+
+                    // (3) back to front
+                    V grec = V{}, drec = V{}, suffix = V{} + T(1);  // suffix: prod (1 - alpha) behind
+                    for (int e = nev - 1; e >= 0; --e) {
+                        const int j = e_j[e];
+                        const V alpha = e_alpha[e], tb = e_tb[e], g = e_g[e];
                         const V w = alpha * tb;
-                        const T* __restrict v = values + int64_t(tl.sid[j]) * C;
+                        const V om = T(1) - alpha;
+                        const T z = s[j].z;
+                        // d/d alpha of color.v_color + depth_sum dD + t_final dT (t_final = tb om suffix)
+                        const V v_alpha = tb * (g - grec) + tb * dD * (z - drec) - dT * tb * suffix;
+                        grec = alpha * g + om * grec;
+                        drec = alpha * z + om * drec;
+                        suffix *= om;
+                        e_tb[e] = w;  // kept for (4)
                         V* __restrict ta = &tacc[size_t(j) * stride];
                         if (!touched[j]) {  // zeroed on first use
                             for (int q = 0; q < stride; ++q) ta[q] = V{};
                             touched[j] = 1;
                         }
-                        // g = <v_color, values_j> per pixel (four partial sums against the FMA latency)
-                        V g0 = V{}, g1 = V{}, g2 = V{}, g3 = V{};
-                        int c = 0;
-                        for (; c + 4 <= C; c += 4) {
-                            g0 += dcv[c] * v[c];
-                            g1 += dcv[c + 1] * v[c + 1];
-                            g2 += dcv[c + 2] * v[c + 2];
-                            g3 += dcv[c + 3] * v[c + 3];
-                        }
-                        for (; c < C; ++c) g0 += dcv[c] * v[c];
-                        const V g = (g0 + g1) + (g2 + g3);
-                        // v_values_j += sum over the group's pixels of w v_color
-                        if (small_c) {
-                            for (int q = 0; q < C; ++q) ta[TGEO + q] += w * dcv[q];
-                        } else {
-                            T* __restrict out = gval + int64_t(tl.sid[j]) * C;
-                            if constexpr (CC > 0 && CC % L == 0) {  // whole vectors, two chains of lanes
-                                constexpr int NV = CC > 0 ? CC / L : 1;
-                                V ga[NV], gb[NV];
-                                for (int q = 0; q < NV; ++q) ga[q] = gb[q] = V{};
-                                for (int l = 0; l < L; l += 2) {
-                                    const T wa = w[l], wb = w[l + 1];
-                                    for (int q = 0; q < NV; ++q) {
-                                        ga[q] += wa * vload(drow + l * C + q * L);
-                                        gb[q] += wb * vload(drow + (l + 1) * C + q * L);
-                                    }
-                                }
-                                for (int q = 0; q < NV; ++q) vstore(out + q * L, vload(out + q * L) + ga[q] + gb[q]);
-                            } else {
-                                T* __restrict ga = dyn_gv.data();
-                                for (int q = 0; q < C; ++q) ga[q] = 0;
-                                for (int l = 0; l < L; ++l) {
-                                    const T wl = w[l];
-                                    const T* __restrict d = drow + l * C;
-                                    for (int q = 0; q < C; ++q) ga[q] += wl * d[q];
-                                }
-                                for (int q = 0; q < C; ++q) out[q] += ga[q];
-                            }
-                        }
-                        const T z = s[j].z;
-                        const V v_alpha = tb * (g - grec) + tb * dD * (z - drec) - dTt * ra;
-                        grec = alpha * g + (T(1) - alpha) * grec;
-                        drec = alpha * z + (T(1) - alpha) * drec;
-                        tr = tb;
-                        const M unclamped = ok & (raw <= T(ALPHA_MAX));  // the clamp passes no gradient
-                        const V vo = unclamped ? v_alpha * ex : V{};
-                        const V vs = unclamped ? -v_alpha * alpha : V{};  // d alpha / d sigma = -alpha
+                        const M fr = e_free[e];
+                        const V vo = fr ? v_alpha * e_ex[e] : V{};
+                        const V vs = fr ? -v_alpha * alpha : V{};  // d alpha / d sigma = -alpha
+                        const T dy = s[j].y - fy;
+                        const V dx = s[j].x - fx;
                         const V vsx = vs * dx;
                         ta[0] += s[j].a * vsx + (s[j].b * dy) * vs;  // v_mean2d x
                         ta[1] += s[j].b * vsx + (s[j].c * dy) * vs;  // v_mean2d y
@@ -522,6 +551,51 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
                         ta[4] += vs * (dy * dy);                     // 2 v_conic c
                         ta[5] += vo;                                 // v_opacity
                         ta[6] += w * dD;                             // v_depth
+                        if (small_c)
+                            for (int q = 0; q < C; ++q) ta[TGEO + q] += w * dcv[q];
+                    }
+
+                    // (4) v_values_j += sum_l w_l v_color_l
+                    if (!small_c) {
+                        if constexpr (NV > 0) {
+                            int e = 0;
+                            for (; e + 4 <= nev; e += 4) {
+                                V acc[4][NV > 0 ? NV : 1];
+                                for (int u = 0; u < 4; ++u)
+                                    for (int q = 0; q < NV; ++q) acc[u][q] = V{};
+                                for (int l = 0; l < L; ++l) {
+                                    V d[NV > 0 ? NV : 1];
+                                    for (int q = 0; q < NV; ++q) d[q] = vload(drow + l * C + q * L);
+                                    for (int u = 0; u < 4; ++u) {
+                                        const T wl = e_tb[e + u][l];
+                                        for (int q = 0; q < NV; ++q) acc[u][q] += wl * d[q];
+                                    }
+                                }
+                                for (int u = 0; u < 4; ++u) {
+                                    T* out = gval + int64_t(tl.sid[e_j[e + u]]) * C;
+                                    for (int q = 0; q < NV; ++q) vstore(out + q * L, vload(out + q * L) + acc[u][q]);
+                                }
+                            }
+                            for (; e < nev; ++e) {
+                                V acc[NV > 0 ? NV : 1];
+                                for (int q = 0; q < NV; ++q) acc[q] = V{};
+                                for (int l = 0; l < L; ++l) {
+                                    const T wl = e_tb[e][l];
+                                    for (int q = 0; q < NV; ++q) acc[q] += wl * vload(drow + l * C + q * L);
+                                }
+                                T* out = gval + int64_t(tl.sid[e_j[e]]) * C;
+                                for (int q = 0; q < NV; ++q) vstore(out + q * L, vload(out + q * L) + acc[q]);
+                            }
+                        } else {
+                            for (int e = 0; e < nev; ++e) {
+                                T* __restrict out = gval + int64_t(tl.sid[e_j[e]]) * C;
+                                for (int l = 0; l < L; ++l) {
+                                    const T wl = e_tb[e][l];
+                                    const T* __restrict d = drow + l * C;
+                                    for (int q = 0; q < C; ++q) out[q] += wl * d[q];
+                                }
+                            }
+                        }
                     }
                 }
             }
@@ -564,6 +638,7 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
             }
         }
     }
+    (void)t_final;
 }
 
 }  // namespace
