@@ -1,0 +1,157 @@
+"""The project's main job on an embedded default: ``h2g-points demo [--out DIR] [--quick]``.
+
+A synthetic tabletop scene with a ground-truth hierarchy is generated (no weights, no network),
+then the whole pipeline runs on it with the ``builtin`` proposals and descriptors: supervision,
+the colour stage, the grouping stage, export, per-view level renders and the evaluation protocols.
+``DIR/report.md`` collects the metrics, the timings and pictures (level renders of a few views and
+a viewer screenshot). Every stage is resumable: rerunning the command reuses what is finished.
+
+Presets: ``configs/demo.yaml`` (under 10 minutes on 2 cores) and ``configs/quick.yaml`` (about two
+minutes; what CI runs). The scene's size is part of the preset table below, not of the config.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from pathlib import Path
+
+from h2g_points.layout import OutDir
+
+# scene generator settings of each demo variant (views, width, height)
+DEMO_SCENES = {
+    "demo": {"preset": "tabletop", "views": 32, "size": (320, 240)},
+    "quick": {"preset": "tabletop", "views": 16, "size": (224, 168)},
+}
+
+
+def run_demo(out_dir="h2g_demo", quick: bool = False, cfg=None) -> Path:
+    """Run the demo into ``out_dir``; returns the path of ``report.md``."""
+    from h2g_points.config import load_config
+    from h2g_points.eval.pipeline import evaluate
+    from h2g_points.scene.synth import make_synthetic_scene
+    from h2g_points.train.pipeline import run_all
+
+    variant = "quick" if quick else "demo"
+    if cfg is None:
+        cfg = load_config(variant)
+    spec = DEMO_SCENES[variant]
+    out = OutDir(out_dir)
+    out.root.mkdir(parents=True, exist_ok=True)
+    scene_dir = out.root / "scene"
+    timings: dict[str, float] = {}
+
+    t0 = time.perf_counter()
+    if not (scene_dir / "gt" / "synth.json").exists():
+        if scene_dir.exists():  # a half-made scene of an interrupted run
+            shutil.rmtree(scene_dir)
+        make_synthetic_scene(
+            scene_dir,
+            preset=spec["preset"],
+            seed=cfg.seed,
+            views=spec["views"],
+            size=spec["size"],
+            oracle=True,
+        )
+    timings["synth_s"] = time.perf_counter() - t0
+
+    reports = run_all(scene_dir, out.root, cfg, resume=True)
+    timings.update(reports.get("timings", {}))
+
+    t0 = time.perf_counter()
+    metrics = evaluate(out.root, scene_dir / "gt", cfg)
+    timings["eval_s"] = time.perf_counter() - t0
+
+    pictures = _pictures(out, cfg)
+    report = _report(out, variant, spec, cfg, reports, metrics, timings, pictures)
+    return report
+
+
+def _pictures(out: OutDir, cfg) -> dict:
+    """A few level renders (overlays) and a viewer screenshot, copied under OUT/report/."""
+    pics: dict = {"renders": [], "screenshot": None, "screenshot_error": None}
+    folder = out.root / "report"
+    folder.mkdir(exist_ok=True)
+    stems = (
+        sorted(p.name for p in out.renders_dir.iterdir() if p.is_dir()) if out.renders_dir.exists() else []
+    )
+    pick = stems[:: max(1, len(stems) // 3)][:3]
+    for stem in pick:
+        row = []
+        for k in range(cfg.export.levels):
+            src = out.render_overlay(stem, k)
+            if src.exists():
+                dst = folder / f"{stem}_level_{k}.png"
+                shutil.copyfile(src, dst)
+                row.append(dst.relative_to(out.root).as_posix())
+        pics["renders"].append((stem, row))
+    try:
+        from h2g_points.export.viewer import take_screenshot
+
+        for k in range(cfg.export.levels):
+            shot = folder / f"viewer_level_{k}.png"
+            take_screenshot(out.root, shot, level=k, size=(800, 600))
+            pics.setdefault("screenshots", []).append(shot.relative_to(out.root).as_posix())
+        pics["screenshot"] = pics["screenshots"][0]
+    except Exception as exc:  # the viewer extra or an offscreen renderer may be missing
+        pics["screenshot_error"] = f"{type(exc).__name__}: {exc}".splitlines()[0]
+    return pics
+
+
+def _fmt(v, digits: int = 3) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}"
+    return str(v)
+
+
+def _report(out: OutDir, variant, spec, cfg, reports, metrics, timings, pictures) -> Path:
+    from h2g_points.utils.io import atomic_write_text
+
+    lines = [
+        f"# h2g_points demo ({variant})",
+        "",
+        f"Synthetic `{spec['preset']}` scene, {spec['views']} views at {spec['size'][0]}x{spec['size'][1]}, "
+        f"seed {cfg.seed}; proposals `{cfg.supervision.proposals}`, descriptors `{cfg.supervision.descriptors}`, "
+        f"variant `{cfg.grouping.variant}`, {cfg.grouping.iterations} grouping iterations.",
+        "",
+        "## Timings",
+        "",
+        "| stage | seconds |",
+        "|---|---|",
+    ]
+    lines += [f"| {k.removesuffix('_s')} | {v:.1f} |" for k, v in timings.items()]
+    lines += [f"| **total** | {sum(timings.values()):.1f} |", ""]
+    colour = reports.get("colour", {})
+    if "test_psnr" in colour:
+        lines += [
+            f"Colour stage: {colour.get('splats')} splats, held-out PSNR {_fmt(colour.get('test_psnr'), 2)} dB.",
+            "",
+        ]
+    lines += ["## Metrics", ""]
+    if out.metrics_md.exists():
+        lines += [out.metrics_md.read_text().strip(), ""]
+    else:
+        lines += ["```json", json.dumps(metrics, indent=1)[:4000], "```", ""]
+    lines += ["## Level renders", ""]
+    for stem, row in pictures["renders"]:
+        lines += [f"**{stem}** (levels coarse to fine)", ""]
+        lines += [" ".join(f"![{stem} level {k}]({p})" for k, p in enumerate(row)), ""]
+    lines += ["## Viewer", ""]
+    if pictures.get("screenshots"):
+        lines += [" ".join(f"![viewer level {k}]({p})" for k, p in enumerate(pictures["screenshots"])), ""]
+    else:
+        lines += [f"(no screenshot: {pictures['screenshot_error']})", ""]
+    lines += [
+        "## Files",
+        "",
+        "- `export/points_levels.ply`: every splat with `level_0` (coarsest) .. `level_{L-1}` labels",
+        "- `export/level_<k>.ply`, `export/hierarchy.json`, `export/features.npz`",
+        "- `renders/<view>/level_<k>.png` (uint16 label maps) and `overlay_level_<k>.png`",
+        "- `metrics.json`, `metrics.md`; `work/` holds supervision, checkpoints and `meta.json`",
+        "",
+        "Open the cloud: `h2g-points view " + str(out.root) + "`.",
+    ]
+    return atomic_write_text(out.report, "\n".join(lines) + "\n")
