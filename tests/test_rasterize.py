@@ -326,13 +326,20 @@ def test_top_k_weights_sum_to_alpha(backend):
 
 
 @needs_core
-def test_top_k_agrees_between_backends():
-    tensors, cam = make_scene(300, 40, 24, channels=1, seed=4)
+@pytest.mark.parametrize(
+    "dtype, k",  # K up to the SIMD width (8 doubles, 16 floats) keeps the lists in vectors; beyond, scalar
+    [(torch.float64, 5), (torch.float64, 8), (torch.float64, 12), (torch.float32, 16), (torch.float32, 20)],
+)
+def test_top_k_agrees_between_backends(dtype, k):
+    tensors, cam = make_scene(
+        300 if k <= 12 else 900, 40, 24, channels=1, seed=4, dtype=dtype, scale=(0.05, 0.2)
+    )
     with torch.no_grad():
-        a = rasterize(*tensors, *cam, backend="cpp", top_k=5)
-        b = rasterize(*tensors, *cam, backend="torch", top_k=5)
+        a = rasterize(*tensors, *cam, backend="cpp", top_k=k)
+        b = rasterize(*tensors, *cam, backend="torch", top_k=k)
+    assert int((a.ids[..., k - 1] >= 0).sum()) > 50  # some lists are full
     assert torch.equal(a.ids, b.ids)
-    assert rel_err(a.weights, b.weights) < 1e-12
+    assert rel_err(a.weights, b.weights) < (1e-12 if dtype == torch.float64 else 1e-5)
     assert a.ids.requires_grad is False and a.weights.requires_grad is False
 
 

@@ -1,13 +1,13 @@
 """Benchmark the splat rasteriser (issue 3): prints JSON and writes the "rasterize" section of BENCHMARKS.md.
 
     .venv/bin/python tools/bench_rasterize.py            # full run (a few minutes on 2 cores)
-    .venv/bin/python tools/bench_rasterize.py --quick    # fewer repeats, no 800x600 torch reference
+    .venv/bin/python tools/bench_rasterize.py --quick    # fewer repeats
 
 Workloads:
   * standard: 256x256, about 30 contributing splats per pixel (measured and reported), C = 3, 32, 256,
     forward and forward+backward, cpp backend at 1 and 2 threads and the torch reference;
-  * 800x600 with 1e5 splats (C = 3 and 32), and its forward-only top-k path (values [N, 1], K = 16) as the
-    grouping stage calls it;
+  * 800x600 with 1e5 splats (C = 3 and 32; cpp only: the reference would take minutes), and the
+    forward-only top-k path (values [N, 1], K = 16) as the grouping stage calls it;
   * projection of 1e6 splats (the core's project_fwd, and the torch reference's projection), next to a
     plain memory copy of the same number of bytes (projection streams 80 bytes per splat).
 Times are medians of repeats (min in brackets); the machine is shared, so the load average before and
@@ -108,9 +108,14 @@ def bench_standard(args) -> list[dict]:
         contrib = contributors(tensors, cam)
         for backend, threads in (("cpp", 1), ("cpp", 2), ("torch", 2)):
             reps = args.repeats if backend == "cpp" else args.torch_repeats
+            warm = 1 if backend == "cpp" else 0  # the reference takes seconds per call
             fwd, fwd_bwd = render_fns(tensors, cam, backend)
-            f_med, f_min = with_threads(threads, lambda fwd=fwd, reps=reps: timeit(fwd, reps))
-            fb_med, fb_min = with_threads(threads, lambda fb=fwd_bwd, reps=reps: timeit(fb, reps))
+            f_med, f_min = with_threads(
+                threads, lambda fwd=fwd, reps=reps, warm=warm: timeit(fwd, reps, warm)
+            )
+            fb_med, fb_min = with_threads(
+                threads, lambda fb=fwd_bwd, reps=reps, warm=warm: timeit(fb, reps, warm)
+            )
             row = dict(
                 workload="256x256",
                 n=args.n_standard,
@@ -133,9 +138,8 @@ def bench_large(args) -> list[dict]:
     for channels in (3, 32):
         tensors, cam = scene(100_000, 800, 600, channels, seed=1, scale=0.01)
         contrib = contributors(tensors, cam)
-        runs = [("cpp", 2)] + ([("torch", 2)] if not args.quick and channels == 3 else [])
-        for backend, threads in runs:
-            reps = args.repeats if backend == "cpp" else args.torch_repeats
+        for backend, threads in (("cpp", 1), ("cpp", 2)):  # the reference would take minutes here
+            reps = args.repeats
             fwd, fwd_bwd = render_fns(tensors, cam, backend)
             f_med, f_min = with_threads(threads, lambda fwd=fwd, reps=reps: timeit(fwd, reps))
             fb_med, fb_min = with_threads(threads, lambda fb=fwd_bwd, reps=reps: timeit(fb, reps))
@@ -269,9 +273,9 @@ def markdown(result: dict) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=15, help="repeats of each cpp measurement (median)")
-    p.add_argument("--torch-repeats", type=int, default=3, help="repeats of each torch-reference measurement")
+    p.add_argument("--torch-repeats", type=int, default=2, help="repeats of each torch-reference measurement")
     p.add_argument("--n-standard", type=int, default=22_000, help="splats in the 256x256 workload")
-    p.add_argument("--quick", action="store_true", help="5 repeats, no 800x600 torch reference")
+    p.add_argument("--quick", action="store_true", help="5 repeats (1 for the torch reference)")
     p.add_argument("--no-write", action="store_true", help="print JSON only, leave BENCHMARKS.md alone")
     args = p.parse_args(argv)
     if args.quick:

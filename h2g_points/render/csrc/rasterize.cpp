@@ -184,6 +184,26 @@ inline void topk_insert(T* tw, int32_t* ti, int& cnt, int k, T w, int32_t id) {
     ti[pos] = id;
 }
 
+// Branch-free insertion of (w, id) into a lane's top list held in one vector (K <= L), sorted by
+// decreasing weight with 0 padding: entries >= w stay, w takes the next slot, the rest shift by one.
+inline Simd<float>::M shift_right(Simd<float>::M v, Simd<float>::M first) {
+    return __builtin_shufflevector(v, first, 16, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14);
+}
+inline Simd<double>::M shift_right(Simd<double>::M v, Simd<double>::M first) {
+    return __builtin_shufflevector(v, first, 8, 0, 1, 2, 3, 4, 5, 6);
+}
+template <typename T>
+inline void topk_insert_vec(typename Simd<T>::V& tw, typename Simd<T>::M& ti, T w, int32_t id) {
+    using V = typename Simd<T>::V;
+    using M = typename Simd<T>::M;
+    const M stay = tw >= w;
+    const M stay_prev = shift_right(stay, M{} - 1);  // slot i follows an entry that stays
+    const V tw_shift = (V)shift_right((M)tw, M{});
+    const M ti_shift = shift_right(ti, M{});
+    tw = stay ? tw : (stay_prev ? V{} + w : tw_shift);
+    ti = stay ? ti : (stay_prev ? M{} + id : ti_shift);
+}
+
 // out[0..C) = sum_k w[k][lane] * values[id[k]][0..C) for 4 lanes at once (independent FMA chains).
 // NC = C / VL when known at compile time (0: any C).
 template <typename T, int NC>
@@ -300,6 +320,8 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
         const int kk = std::max(top_k, 1);
         std::vector<T> tw(size_t(L) * kk);
         std::vector<int32_t> ti(size_t(L) * kk);
+        std::vector<V> vtw(L);  // top lists as vectors when K <= L
+        std::vector<M> vti(L);
 #pragma omp for schedule(dynamic, 1)
         for (int tile = 0; tile < n_tiles; ++tile) {
             const int ty = tile / tiles_x, tx = tile % tiles_x;
@@ -326,6 +348,9 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
                     V tr = V{} + T(1), dacc = V{};
                     M last = M{};
                     int cnt[L] = {0};
+                    V kth = V{};  // per lane: the K-th largest weight so far (0 until K are kept)
+                    if (top_k && top_k <= L)
+                        for (int l = 0; l < L; ++l) vtw[l] = V{}, vti[l] = M{} - 1;
                     int nev = 0;
                     for (int k = 0; k < nrow; ++k) {  // branch-free over the row's list
                         const int j = rows[k];
@@ -341,9 +366,19 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
                             const T* __restrict v = values + int64_t(sid[j]) * C;
                             for (int c = 0; c < C; ++c) acc[c] += w * v[c];
                         }
-                        if (top_k) {
-                            for (int l = 0; l < L; ++l)
-                                if (w[l] > T(0)) topk_insert(&tw[l * kk], &ti[l * kk], cnt[l], top_k, w[l], sid[j]);
+                        if (top_k) {  // lanes whose weight beats their current K-th largest
+                            uint32_t bits = bitmask(w > kth);
+                            while (bits) {
+                                const int l = __builtin_ctz(bits);
+                                bits &= bits - 1;
+                                if (top_k <= L) {
+                                    topk_insert_vec<T>(vtw[l], vti[l], w[l], sid[j]);
+                                    kth[l] = vtw[l][top_k - 1];
+                                } else {
+                                    topk_insert(&tw[l * kk], &ti[l * kk], cnt[l], top_k, w[l], sid[j]);
+                                    if (cnt[l] == top_k) kth[l] = tw[l * kk + top_k - 1];
+                                }
+                            }
                         }
                         if (any(st.term)) {
                             done |= st.term;
@@ -373,8 +408,12 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
                         if (top_k) {
                             int64_t* oi = top_ids + pix * top_k;
                             T* ow = top_w + pix * top_k;
-                            for (int k = 0; k < cnt[l]; ++k) oi[k] = ti[l * kk + k], ow[k] = tw[l * kk + k];
-                            for (int k = cnt[l]; k < top_k; ++k) oi[k] = -1, ow[k] = 0;
+                            if (top_k <= L) {  // 0 weight padding carries id -1
+                                for (int k = 0; k < top_k; ++k) oi[k] = int64_t(vti[l][k]), ow[k] = vtw[l][k];
+                            } else {
+                                for (int k = 0; k < cnt[l]; ++k) oi[k] = ti[l * kk + k], ow[k] = tw[l * kk + k];
+                                for (int k = cnt[l]; k < top_k; ++k) oi[k] = -1, ow[k] = 0;
+                            }
                         }
                     }
                 }

@@ -50,6 +50,41 @@ inline bool any(const M& m) {
 #endif
 }
 
+// lane l of the mask -> bit l
+inline uint32_t bitmask(const Simd<float>::M& m) {
+#if defined(__AVX512DQ__)
+    __m512i x;
+    std::memcpy(&x, &m, 64);
+    return uint32_t(_mm512_movepi32_mask(x));
+#elif defined(__AVX2__)
+    __m256 a, b;
+    std::memcpy(&a, &m, 32);
+    std::memcpy(&b, reinterpret_cast<const char*>(&m) + 32, 32);
+    return uint32_t(_mm256_movemask_ps(a)) | (uint32_t(_mm256_movemask_ps(b)) << 8);
+#else
+    uint32_t bits = 0;
+    for (int l = 0; l < 16; ++l) bits |= uint32_t(m[l] != 0) << l;
+    return bits;
+#endif
+}
+
+inline uint32_t bitmask(const Simd<double>::M& m) {
+#if defined(__AVX512DQ__)
+    __m512i x;
+    std::memcpy(&x, &m, 64);
+    return uint32_t(_mm512_movepi64_mask(x));
+#elif defined(__AVX2__)
+    __m256d a, b;
+    std::memcpy(&a, &m, 32);
+    std::memcpy(&b, reinterpret_cast<const char*>(&m) + 32, 32);
+    return uint32_t(_mm256_movemask_pd(a)) | (uint32_t(_mm256_movemask_pd(b)) << 4);
+#else
+    uint32_t bits = 0;
+    for (int l = 0; l < 8; ++l) bits |= uint32_t(m[l] != 0) << l;
+    return bits;
+#endif
+}
+
 template <typename M>
 inline bool all(const M& m) {  // every lane true (-1)
     return !any(~m);
