@@ -57,7 +57,7 @@ export:
     0.05, 0.04, 0.035, 0.03, 0.025, 0.02, 0.015, 0.01, 0.0075, 0.005, 0.0035, 0.002]
   min_cluster_size: 30
   min_samples: 30
-  cluster_selection_method: eom
+  cluster_selection_method: leaf
   allow_single_cluster: true
   max_nodes: 10000
   max_cluster_points: 20000

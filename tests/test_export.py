@@ -132,6 +132,20 @@ def test_scale_runs():
     assert [r.tolist() for r in scale_runs(np.array([0.3, 0.1]), 1)] == [[0.3, 0.1]]
 
 
+def test_leaf_selection_keeps_splitting_noisy_groups():
+    # noisier planted groups (RMS noise 0.06 against fine groups 0.11 apart, 10 % noise splats): 'eom'
+    # keeps medium groups whole at every epsilon (their whole is more stable), 'leaf' splits them
+    gt = planted_features(3000, 16, seed=0, noise=0.06, noise_fraction=0.1)
+    clean = gt.labels[:, 0] >= 0
+    scores = {}
+    for method in ("leaf", "eom"):
+        tree = build_hierarchy(gt.tangent, ExportConfig(cluster_selection_method=method), show_progress=False)
+        labels = tree.level_labels(3)
+        scores[method] = [ari(gt.labels[clean, k], labels[clean, k]) for k in range(3)]
+    assert min(scores["leaf"][:2]) > 0.97 and scores["leaf"][2] > 0.8, scores  # 1.0, 1.0, 0.84 when written
+    assert scores["eom"][1] < 0.9 and scores["eom"][2] < scores["leaf"][2] - 0.1, scores  # 0.52, 0.64
+
+
 def test_subsampled_nodes_still_recover_groups():
     gt = planted_features(4000, 16, seed=2)
     cfg = ExportConfig(max_cluster_points=600)

@@ -57,8 +57,11 @@ class ExportConfig:
     """HDBSCAN cluster-selection epsilons, coarse to fine (tangent-space distances; the paper's)."""
     min_cluster_size: int = 30
     min_samples: int = 30
-    cluster_selection_method: str = "eom"
-    """HDBSCAN's 'eom' (its default; the paper names no other) or 'leaf'."""
+    cluster_selection_method: str = "leaf"
+    """HDBSCAN's cluster selection, 'leaf' or 'eom' (the paper names none). With 'leaf' the clusters
+    of a node at epsilon are those of its HDBSCAN tree that exist at that distance; 'eom' keeps a
+    node whole at every epsilon when the whole is more stable than its parts, which stops the sweep
+    early on noisy features (docs/export.md)."""
     allow_single_cluster: bool = True
     """Let HDBSCAN keep a node whole, so that a node splits only at an epsilon below the distance
     between its parts (with false, every node splits at the first epsilon, whatever its scale)."""

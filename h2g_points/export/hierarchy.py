@@ -203,17 +203,23 @@ def _select(condensed, stability: dict, eps: float, cfg: ExportConfig) -> np.nda
     return np.asarray(labels)
 
 
-def _reduce(x: np.ndarray, sample: np.ndarray, dim: int) -> np.ndarray:
-    """Project ``x`` [n, D] onto the top ``dim`` principal axes of ``x[sample]`` (no-op if D <= dim)."""
+def _reduce(x: np.ndarray, idx: np.ndarray, sample: np.ndarray, dim: int, chunk: int = 65536) -> np.ndarray:
+    """float64 [n, d]: rows ``x[idx]`` projected on the top ``dim`` principal axes of ``x[idx[sample]]``.
+
+    No projection when ``dim`` is 0 or D <= dim. Projected in chunks, so that a node of 10^6 splats at
+    D=256 never holds a float64 copy of its features.
+    """
     if dim <= 0 or x.shape[1] <= dim:
-        return x
-    xs = x[sample]
+        return x[idx].astype(np.float64)
+    xs = x[idx[sample]].astype(np.float64)
     mu = xs.mean(axis=0)
     xc = xs - mu
-    cov = xc.T @ xc
-    _, vecs = np.linalg.eigh(cov)
+    _, vecs = np.linalg.eigh(xc.T @ xc)
     axes = vecs[:, ::-1][:, :dim]
-    return (x - mu) @ axes
+    out = np.empty((idx.size, dim), np.float64)
+    for lo in range(0, idx.size, chunk):
+        out[lo : lo + chunk] = (x[idx[lo : lo + chunk]].astype(np.float64) - mu) @ axes
+    return out
 
 
 def _nearest(coords: np.ndarray, ref: np.ndarray, queries: np.ndarray) -> np.ndarray:
@@ -300,7 +306,7 @@ def build_hierarchy(
             sample = np.sort(rng.choice(m, cfg.max_cluster_points, replace=False))
         else:
             sample = np.arange(m)
-        coords = _reduce(x[idx].astype(np.float64), sample, cfg.pca_dim)
+        coords = _reduce(x, idx, sample, cfg.pca_dim)
         condensed, stability = _fit_tree(coords[sample], cfg)
         n_fits += 1
         if not (condensed["child_size"] > 1).any():  # no cluster split anywhere: never splits

@@ -4,9 +4,11 @@ For every view and level k: ``OUT/renders/<stem>/level_<k>.png``, a uint16 label
 value = node id + 1 (the ids of ``OUT/export/hierarchy.json``) and 0 = none, and
 ``OUT/renders/<stem>/overlay_level_<k>.png``, the photo with the groups' colours over it.
 
-A pixel's label at level k is the label with the largest summed compositing weight among its top-K
-contributors (``export.render_top_k``); pixels whose rendered alpha is below ``export.render_min_alpha``
-(or whose contributors are all unassigned) get 0.
+A pixel's label at level 0 is the label with the largest summed compositing weight among its top-K
+contributors (``export.render_top_k``); at level k + 1 the same among the contributors inside the
+group chosen at level k, so a pixel's labels are nested across levels as the splats' are. Pixels
+whose rendered alpha is below ``export.render_min_alpha`` (or whose contributors are all
+unassigned) get 0.
 """
 
 from __future__ import annotations
@@ -21,10 +23,11 @@ from h2g_points.errors import InputError
 
 
 def vote_labels(ids: np.ndarray, weights: np.ndarray, labels: np.ndarray, chunk: int = 65536) -> np.ndarray:
-    """Per pixel, per level: the label with the largest summed weight among the top-K contributors.
+    """Per pixel, coarse to fine: the label with the largest summed weight among the top-K contributors.
 
     ids int [..., K] (-1 padding), weights float [..., K], labels int [N, L] (-1 unassigned)
-    -> int32 [..., L], -1 where no contributor has a label.
+    -> int32 [..., L], -1 where no contributor has a label. At level k + 1 only the contributors
+    inside the group chosen at level k vote, so the labels of a pixel are nested like the splats'.
     """
     ids = np.asarray(ids)
     weights = np.asarray(weights, np.float64)
@@ -40,18 +43,20 @@ def vote_labels(ids: np.ndarray, weights: np.ndarray, labels: np.ndarray, chunk:
     out = np.full((ids2.shape[0], n_levels), -1, np.int32)
     for lo in range(0, ids2.shape[0], chunk):
         i, w = ids2[lo : lo + chunk], w2[lo : lo + chunk]
-        has = i >= 0
-        safe = np.where(has, i, 0)
+        eligible = i >= 0
+        safe = np.where(eligible, i, 0)
         rows = np.arange(i.shape[0])
         for lvl in range(n_levels):
-            lab = np.where(has, labels[safe, lvl], -1)  # [P, K]
+            lab = np.where(eligible, labels[safe, lvl], -1)  # [P, K]
             ok = lab >= 0
             wk = np.where(ok, w, 0.0)
             same = (lab[:, :, None] == lab[:, None, :]).astype(np.float64)
             score = np.einsum("pij,pj->pi", same, wk)
             score = np.where(ok, score, -1.0)
             best = score.argmax(axis=1)  # ties: the earlier (heavier) contributor
-            out[lo : lo + chunk, lvl] = np.where(ok.any(axis=1), lab[rows, best], -1)
+            pick = np.where(ok.any(axis=1), lab[rows, best], -1)
+            out[lo : lo + chunk, lvl] = pick
+            eligible &= lab == pick[:, None]
     return out.reshape(*lead, n_levels)
 
 

@@ -99,6 +99,7 @@ def write_work(
     colors: np.ndarray | None = None,
     curvature: float = 1.0,
     variant: str = "hyperbolic",
+    splat_scale: float = 0.02,
     seed: int = 0,
 ) -> None:
     """Save splats at ``means`` and their features in the work-folder format of INTERFACES.md."""
@@ -118,7 +119,7 @@ def write_work(
     splats = Splats(
         means=torch.as_tensor(means, dtype=torch.float32),
         quats=torch.as_tensor(quats),
-        scales=torch.full((n, 3), 0.02),
+        scales=torch.full((n, 3), float(splat_scale)),
         opacities=torch.full((n,), 0.8),
         colors=torch.as_tensor(colors, dtype=torch.float32),
     )
@@ -140,6 +141,7 @@ def planted_work(
     dim: int = 16,
     *,
     scene_dir: str | os.PathLike | None = None,
+    splat_scale: float = 0.02,
     seed: int = 0,
     **kwargs,
 ) -> PlantedGroups:
@@ -149,7 +151,7 @@ def planted_work(
     gt = planted_features(n, dim, seed=seed, **kwargs)
     hue = (gt.labels[:, 0].clip(0) * 0.3 + 0.2) % 1.0
     colors = np.stack([hue, 1.0 - hue, np.full_like(hue, 0.5)], axis=1)
-    write_work(work, gt.means, gt.tangent, colors=colors, seed=seed)
+    write_work(work, gt.means, gt.tangent, colors=colors, splat_scale=splat_scale, seed=seed)
     if scene_dir is not None:
         Path(scene_dir).mkdir(parents=True, exist_ok=True)
         WorkDir(work).bind_scene(scene_dir)
