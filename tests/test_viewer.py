@@ -114,6 +114,17 @@ def test_view_errors(out, tmp_path, capsys):
     assert not (tmp_path / "a.png").exists()
 
 
+def test_window_without_display_says_what_to_do(out, capsys, monkeypatch):
+    pytest.importorskip("open3d")
+    from h2g_points.cli import main
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert main(["view", str(out)]) == 2
+    msg = capsys.readouterr().err
+    assert "no display" in msg and "--screenshot" in msg and "xvfb-run" in msg
+
+
 def test_without_open3d_names_the_extra(out):
     code = textwrap.dedent(
         f"""

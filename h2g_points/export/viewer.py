@@ -243,13 +243,18 @@ def interactive(out: str | os.PathLike, level: int = 0, *, script: list[str] | N
     o3d = _o3d()
     cloud = load_cloud(out)
     state = ViewerState(cloud, level)
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        # open3d would fall back to an invisible EGL window and return at once
+        raise InputError(
+            "h2g-points view: no display (DISPLAY is not set); use --screenshot FILE.png or run under xvfb-run -a"
+        )
     pc = _point_cloud(o3d, cloud.xyz, state.colors())
     camera = None
     while True:
         vis = o3d.visualization.VisualizerWithKeyCallback()
         if not vis.create_window(state.title(), 1280, 960):
             raise InputError(
-                "h2g-points view: cannot open a window (no display?); use --screenshot FILE.png or run under xvfb-run"
+                "h2g-points view: cannot open a window; use --screenshot FILE.png or run under xvfb-run -a"
             )
         vis.add_geometry(pc)
         vis.get_render_option().point_size = 2.0
