@@ -153,14 +153,7 @@ class GroupingTrainer:
         from h2g_points.train.losses import euclidean_loss, hierarchy_loss
 
         if self.cfg.grouping.variant == "euclidean":
-            return euclidean_loss(
-                s,
-                labels,
-                pool.forest,
-                self.cfg.loss,
-                self.cfg.grouping.euclidean_temperature,
-                generator=self.generator,
-            )
+            return euclidean_loss(s, labels, pool.forest, self.cfg.loss, self.cfg.grouping.euclidean_temperature)
         return hierarchy_loss(
             s, labels, pool.forest, self.cfg.loss, self.field.curvature, generator=self.generator
         )
