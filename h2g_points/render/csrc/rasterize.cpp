@@ -15,16 +15,8 @@
 #include <limits>
 #include <type_traits>
 
-
 #include "rasterize.h"
 #include "simd.h"
-
-#ifdef H2G_COUNTERS
-long long h2g_counters[8];
-#define H2G_COUNT(i) (++h2g_counters[i])
-#else
-#define H2G_COUNT(i) ((void)0)
-#endif
 
 namespace h2g {
 
@@ -186,12 +178,23 @@ inline void topk_insert(T* tw, int32_t* ti, int& cnt, int k, T w, int32_t id) {
 
 // Branch-free insertion of (w, id) into a lane's top list held in one vector (K <= L), sorted by
 // decreasing weight with 0 padding: entries >= w stay, w takes the next slot, the rest shift by one.
+// lanes moved up by one; lane 0 takes lane 0 of `first`
+#if defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 12)
 inline Simd<float>::M shift_right(Simd<float>::M v, Simd<float>::M first) {
     return __builtin_shufflevector(v, first, 16, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14);
 }
 inline Simd<double>::M shift_right(Simd<double>::M v, Simd<double>::M first) {
     return __builtin_shufflevector(v, first, 8, 0, 1, 2, 3, 4, 5, 6);
 }
+#else
+template <typename M>
+inline M shift_right(M v, M first) {
+    M r;
+    r[0] = first[0];
+    for (unsigned l = 1; l < sizeof(M) / sizeof(v[0]); ++l) r[l] = v[l - 1];
+    return r;
+}
+#endif
 template <typename T>
 inline void topk_insert_vec(typename Simd<T>::V& tw, typename Simd<T>::M& ti, T w, int32_t id) {
     using V = typename Simd<T>::V;
