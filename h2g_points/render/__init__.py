@@ -10,6 +10,10 @@ Three layers as in gsplat: this module validates the inputs and makes them conti
 holds the ``torch.autograd.Function`` around the C++ core ``_core`` (paired forward/backward kernels on
 raw buffers, OpenMP, no torch); ``_torch_impl`` is the pure-torch reference, the specification
 (``backend="torch"``). What is computed (projection, tiles, cut-offs) is described in ``_torch_impl``.
+
+The C++ core uses ``torch.get_num_threads()`` OpenMP threads. When the cores are busy with other work,
+``torch.set_num_threads(1)`` is faster: every parallel region then waits for the descheduled thread.
+Memory: the backward keeps one [N, C] gradient buffer per extra thread.
 """
 
 from __future__ import annotations
