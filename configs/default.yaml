@@ -39,7 +39,8 @@ supervision:
   workers: 2
 colour: {iterations: 3000, image_scale: 0.5, ssim_weight: 0.2, lr_means: 0.00016, lr_scales: 0.005, lr_quats: 0.001,
   lr_opacities: 0.05, lr_colors: 0.0025, densify: true, densify_from: 300, densify_until: 2000, densify_every: 100,
-  densify_grad_threshold: 0.0002, prune_opacity: 0.005, max_splats: 300000, checkpoint_every: 1000, eval_every: 0}
+  densify_grad_threshold: 0.001, densify_max_growth: 0.25, prune_opacity: 0.005, max_splats: 300000, checkpoint_every: 1000,
+  eval_every: 0}
 grouping: {feature_dim: 256, curvature: 1.0, iterations: 20000, rays_per_iter: 8192, lr: 0.001, lr_final: 0.0001,
   warmup: 1000, weight_decay: 1.0e-06, grad_clip: 1.0, top_k: 8, min_alpha: 0.5, head: none, splat_dim: 0,
   pool_per_view: 65536, init_std: 0.1, variant: hyperbolic, euclidean_temperature: 0.1, checkpoint_every: 2000}

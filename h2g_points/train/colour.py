@@ -181,7 +181,7 @@ class ColourTrainer:
         big_grad = avg >= c.densify_grad_threshold
         scale_max = torch.exp(p["log_scales"]).max(dim=1).values
         small = scale_max <= 0.01 * self.extent
-        room = max(c.max_splats - n, 0)
+        room = max(min(c.max_splats - n, int(c.densify_max_growth * n)), 0)
         clone = big_grad & small
         split = big_grad & ~small
         # keep within the budget: the largest gradients first
@@ -365,6 +365,8 @@ def train_colour(
     trainer = ColourTrainer(scene, work, splats, cfg)
     if resume and work.colour_checkpoint.exists():
         trainer.load_state_dict(load_checkpoint(work.colour_checkpoint, "colour"))
+    if trainer.iteration == 0:
+        trainer.initial_metrics = trainer.evaluate()
     trainer.train(stop_at=stop_at)
     if trainer.iteration >= cfg.colour.iterations:
         trainer.metrics = trainer.evaluate()

@@ -26,7 +26,12 @@ class ColourConfig:
     densify_from: int = 300
     densify_until: int = 2000
     densify_every: int = 100
-    densify_grad_threshold: float = 2e-4
+    densify_grad_threshold: float = 1e-3
+    """Average view-space positional gradient (NDC units) above which a splat is cloned or split.
+    3DGS uses 2e-4 on its exact 2-D gradients; ours are estimated from the 3-D ones (``|dL/dmean| z/f``)
+    and run higher (median ~3e-4 on the synthetic scenes after 100 iterations), hence 1e-3."""
+    densify_max_growth: float = 0.25
+    """One densification step adds at most this fraction of the current splats (largest gradients first)."""
     prune_opacity: float = 0.005
     max_splats: int = 300000
     checkpoint_every: int = 1000

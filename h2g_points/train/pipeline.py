@@ -90,6 +90,7 @@ def train(scene_dir, work_dir, cfg, stage: str = "all", resume: bool = False) ->
                 "initial_splats": len(init),
                 "splats": int(trainer.params["means"].shape[0]),
                 "test_psnr": metrics.get("psnr"),
+                "initial_test_psnr": getattr(trainer, "initial_metrics", {}).get("psnr"),
                 "test_views": metrics.get("views"),
             }
             work.update_meta(timings={"colour_s": reports["colour"]["seconds"]}, colour=reports["colour"])
