@@ -119,8 +119,8 @@ def test_resume_equals_uninterrupted(tiny_scene, tmp_path):
     for w in (a, b):
         w.root.mkdir()
         (w.root / "supervision").symlink_to(WorkDir(work).supervision_dir)
-    full = train_grouping(sc, a, splats, cfg)
-    part = train_grouping(sc, b, splats, cfg, stop_at=100)  # checkpoint at 80, stopped at 100
+    assert train_grouping(sc, a, splats, cfg).iteration == cfg.grouping.iterations
+    part = train_grouping(sc, b, splats, cfg, stop_at=100)  # stopped at 100 (its last checkpoint)
     assert part.iteration == 100 and not b.features_file.exists()
     resumed = train_grouping(sc, b, splats, cfg, resume=True)
     assert resumed.iteration == cfg.grouping.iterations
