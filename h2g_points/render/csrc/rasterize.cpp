@@ -207,41 +207,38 @@ inline void topk_insert_vec(typename Simd<T>::V& tw, typename Simd<T>::M& ti, T 
     ti = stay ? ti : (stay_prev ? M{} + id : ti_shift);
 }
 
-// out[0..C) = sum_k w[k][lane] * values[id[k]][0..C) for 4 lanes at once (independent FMA chains).
-// NC = C / VL when known at compile time (0: any C).
-template <typename T, int NC>
-inline void gather_axpy4(int nev, const typename Simd<T>::V* __restrict ew, const int32_t* __restrict eid,
-                         int lane0, int nl, const T* __restrict values, int C, T* const out[4]) {
+// out[l][c0 .. c0 + NB L) = sum_k w[k][lane0 + l] * values[id[k]][...] for 4 lanes at once: NB vectors per
+// lane in registers (independent FMA chains), each value row loaded once for the 4 lanes.
+template <typename T, int NB>
+inline void axpy_block(int nev, const typename Simd<T>::V* __restrict ew, const int32_t* __restrict eid, int lane0,
+                       int nl, const T* __restrict values, int C, int c0, T* const out[4]) {
     using V = typename Simd<T>::V;
     constexpr int VL = Simd<T>::L;
-    int c0 = 0;
-    if constexpr (NC > 0) {
-        static_assert(NC <= 4, "at most 4 chunks in registers");
-        V acc[4][NC];
-        for (int l = 0; l < 4; ++l)
-            for (int u = 0; u < NC; ++u) acc[l][u] = V{};
-        for (int k = 0; k < nev; ++k) {
-            const T* v = values + int64_t(eid[k]) * C;
-            V vv[NC];
-            for (int u = 0; u < NC; ++u) vv[u] = vload(v + u * VL);
-            for (int l = 0; l < 4; ++l) {
-                const T w = ew[k][lane0 + l];
-                for (int u = 0; u < NC; ++u) acc[l][u] += w * vv[u];
-            }
-        }
-        for (int l = 0; l < nl; ++l)
-            for (int u = 0; u < NC; ++u) vstore(out[l] + u * VL, acc[l][u]);
-        c0 = NC * VL;
-    } else {
-        for (; c0 + VL <= C; c0 += VL) {
-            V acc[4] = {V{}, V{}, V{}, V{}};
-            for (int k = 0; k < nev; ++k) {
-                const V vv = vload(values + int64_t(eid[k]) * C + c0);
-                for (int l = 0; l < 4; ++l) acc[l] += ew[k][lane0 + l] * vv;
-            }
-            for (int l = 0; l < nl; ++l) vstore(out[l] + c0, acc[l]);
+    V acc[4][NB];
+    for (int l = 0; l < 4; ++l)
+        for (int u = 0; u < NB; ++u) acc[l][u] = V{};
+    for (int k = 0; k < nev; ++k) {
+        const T* v = values + int64_t(eid[k]) * C + c0;
+        V vv[NB];
+        for (int u = 0; u < NB; ++u) vv[u] = vload(v + u * VL);
+        for (int l = 0; l < 4; ++l) {
+            const T w = ew[k][lane0 + l];
+            for (int u = 0; u < NB; ++u) acc[l][u] += w * vv[u];
         }
     }
+    for (int l = 0; l < nl; ++l)
+        for (int u = 0; u < NB; ++u) vstore(out[l] + c0 + u * VL, acc[l][u]);
+}
+
+// out[l][0..C) = sum_k w[k][lane0 + l] * values[id[k]][0..C) for the group's lanes lane0 .. lane0 + nl
+template <typename T>
+inline void gather_axpy4(int nev, const typename Simd<T>::V* __restrict ew, const int32_t* __restrict eid,
+                         int lane0, int nl, const T* __restrict values, int C, T* const out[4]) {
+    constexpr int VL = Simd<T>::L;
+    int c0 = 0;
+    for (; c0 + 4 * VL <= C; c0 += 4 * VL) axpy_block<T, 4>(nev, ew, eid, lane0, nl, values, C, c0, out);
+    for (; c0 + 2 * VL <= C; c0 += 2 * VL) axpy_block<T, 2>(nev, ew, eid, lane0, nl, values, C, c0, out);
+    for (; c0 + VL <= C; c0 += VL) axpy_block<T, 1>(nev, ew, eid, lane0, nl, values, C, c0, out);
     if (c0 < C) {  // remainder channels, scalar
         for (int l = 0; l < nl; ++l)
             for (int c = c0; c < C; ++c) out[l][c] = 0;
@@ -306,7 +303,6 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
     constexpr int L = S::L;
     const int C = CC > 0 ? CC : in.channels;
     const bool deferred = CC > 0 ? CC >= 16 : C >= 16;
-    constexpr int NC = (CC >= 16 && CC % L == 0 && CC / L <= 4) ? CC / L : 0;
     const int W = in.width, H = in.height;
     const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
     const int n_tiles = tiles_x * tiles_y;
@@ -394,7 +390,7 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
                         for (int l0 = 0; l0 < nl; l0 += 4) {
                             T* outs[4];
                             for (int l = 0; l < 4; ++l) outs[l] = color + (pix0 + std::min(l0 + l, nl - 1)) * C;
-                            gather_axpy4<T, NC>(nev, ev_w.data(), ev_id.data(), l0, std::min(4, nl - l0), values, C,
+                            gather_axpy4<T>(nev, ev_w.data(), ev_id.data(), l0, std::min(4, nl - l0), values, C,
                                                 outs);
                         }
                     } else {
@@ -425,6 +421,43 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
     }
 }
 
+// v_values rows += sum_l w[e][l] * drow[l][c0 .. c0 + NB L) for every event e, four events at a time
+// (NB vectors per event in registers: independent FMA chains, each row of drow loaded once per block).
+template <typename T, int NB>
+inline void add_wdc(int nev, const typename Simd<T>::V* __restrict ew, const int32_t* __restrict ej,
+                    const int32_t* __restrict sid, const T* __restrict drow, int C, int c0, T* __restrict gval) {
+    using V = typename Simd<T>::V;
+    constexpr int L = Simd<T>::L;
+    int e = 0;
+    for (; e + 4 <= nev; e += 4) {
+        V acc[4][NB];
+        for (int u = 0; u < 4; ++u)
+            for (int q = 0; q < NB; ++q) acc[u][q] = V{};
+        for (int l = 0; l < L; ++l) {
+            V d[NB];
+            for (int q = 0; q < NB; ++q) d[q] = vload(drow + l * C + c0 + q * L);
+            for (int u = 0; u < 4; ++u) {
+                const T wl = ew[e + u][l];
+                for (int q = 0; q < NB; ++q) acc[u][q] += wl * d[q];
+            }
+        }
+        for (int u = 0; u < 4; ++u) {
+            T* out = gval + int64_t(sid[ej[e + u]]) * C + c0;
+            for (int q = 0; q < NB; ++q) vstore(out + q * L, vload(out + q * L) + acc[u][q]);
+        }
+    }
+    for (; e < nev; ++e) {
+        V acc[NB];
+        for (int q = 0; q < NB; ++q) acc[q] = V{};
+        for (int l = 0; l < L; ++l) {
+            const T wl = ew[e][l];
+            for (int q = 0; q < NB; ++q) acc[q] += wl * vload(drow + l * C + c0 + q * L);
+        }
+        T* out = gval + int64_t(sid[ej[e]]) * C + c0;
+        for (int q = 0; q < NB; ++q) vstore(out + q * L, vload(out + q * L) + acc[q]);
+    }
+}
+
 // -------------------------------------------------------------------------------------- backward
 constexpr int GEO = 8;   // per-splat gradient slots: mean2d x, y, conic a, b, c, opacity, depth
 constexpr int TGEO = 7;  // per-tile lane-vector accumulators reduced into the GEO slots
@@ -445,7 +478,6 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
     constexpr int L = S::L;
     const int C = CC > 0 ? CC : in.channels;
     const bool small_c = C <= 8;  // v_values as lane vectors per tile entry
-    constexpr int NV = (CC > 8 && CC % L == 0 && CC / L <= 4) ? CC / L : 0;  // whole vectors per row
     const int W = in.width, H = in.height;
     const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
     const int n_tiles = tiles_x * tiles_y;
@@ -599,43 +631,15 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
 
                     // (4) v_values_j += sum_l w_l v_color_l
                     if (!small_c) {
-                        if constexpr (NV > 0) {
-                            int e = 0;
-                            for (; e + 4 <= nev; e += 4) {
-                                V acc[4][NV > 0 ? NV : 1];
-                                for (int u = 0; u < 4; ++u)
-                                    for (int q = 0; q < NV; ++q) acc[u][q] = V{};
-                                for (int l = 0; l < L; ++l) {
-                                    V d[NV > 0 ? NV : 1];
-                                    for (int q = 0; q < NV; ++q) d[q] = vload(drow + l * C + q * L);
-                                    for (int u = 0; u < 4; ++u) {
-                                        const T wl = e_tb[e + u][l];
-                                        for (int q = 0; q < NV; ++q) acc[u][q] += wl * d[q];
-                                    }
-                                }
-                                for (int u = 0; u < 4; ++u) {
-                                    T* out = gval + int64_t(tl.sid[e_j[e + u]]) * C;
-                                    for (int q = 0; q < NV; ++q) vstore(out + q * L, vload(out + q * L) + acc[u][q]);
-                                }
-                            }
-                            for (; e < nev; ++e) {
-                                V acc[NV > 0 ? NV : 1];
-                                for (int q = 0; q < NV; ++q) acc[q] = V{};
-                                for (int l = 0; l < L; ++l) {
-                                    const T wl = e_tb[e][l];
-                                    for (int q = 0; q < NV; ++q) acc[q] += wl * vload(drow + l * C + q * L);
-                                }
-                                T* out = gval + int64_t(tl.sid[e_j[e]]) * C;
-                                for (int q = 0; q < NV; ++q) vstore(out + q * L, vload(out + q * L) + acc[q]);
-                            }
-                        } else {
-                            for (int e = 0; e < nev; ++e) {
-                                T* __restrict out = gval + int64_t(tl.sid[e_j[e]]) * C;
-                                for (int l = 0; l < L; ++l) {
-                                    const T wl = e_tb[e][l];
-                                    const T* __restrict d = drow + l * C;
-                                    for (int q = 0; q < C; ++q) out[q] += wl * d[q];
-                                }
+                        int c0 = 0;
+                        for (; c0 + 4 * L <= C; c0 += 4 * L) add_wdc<T, 4>(nev, e_tb.data(), e_j.data(), tl.sid.data(), drow, C, c0, gval);
+                        for (; c0 + 2 * L <= C; c0 += 2 * L) add_wdc<T, 2>(nev, e_tb.data(), e_j.data(), tl.sid.data(), drow, C, c0, gval);
+                        for (; c0 + L <= C; c0 += L) add_wdc<T, 1>(nev, e_tb.data(), e_j.data(), tl.sid.data(), drow, C, c0, gval);
+                        for (int e = 0; c0 < C && e < nev; ++e) {  // remainder channels, scalar
+                            T* __restrict out = gval + int64_t(tl.sid[e_j[e]]) * C;
+                            for (int l = 0; l < L; ++l) {
+                                const T wl = e_tb[e][l];
+                                for (int q = c0; q < C; ++q) out[q] += wl * drow[l * C + q];
                             }
                         }
                     }
