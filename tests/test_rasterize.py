@@ -103,6 +103,19 @@ def num(t) -> float:
     return float(t.detach()) if isinstance(t, torch.Tensor) else float(t)
 
 
+def test_api_surface():
+    import h2g_points.render as render
+
+    assert sorted(render.__all__) == ["RasterOutput", "core_available", "rasterize"]
+    for name in render.__all__:
+        assert hasattr(render, name), name
+    if core_available():
+        from h2g_points.render import _core
+
+        names = {"project_fwd", "project_bwd", "rasterize_fwd", "rasterize_bwd", "check_splats", "constants"}
+        assert names <= set(dir(_core))
+
+
 def test_constants_match_the_core():
     assert _constants.ALPHA_MIN == pytest.approx(1 / 255)
     if not core_available():
