@@ -10,6 +10,17 @@ sphere (``variant='euclidean'``, the baseline the paper argues against):
 
 The per-splat feature (what the export clusters) is the same map applied to one splat:
 ``s_i = project(G(u_i), c)``, given in the tangent space at the origin, ``z_i = log0(s_i)``.
+
+Training does not need the ``D``-dimensional features themselves: every loss term is a function of
+inner products and norms of the space parts (hyperbolic geometry is invariant under rotations of
+the space coordinates), so any isometric copy of ``G(h)`` gives the same loss. With a linear head
+``G(h) = W h + b`` (``W [D, d]``) and ``d + 1 < D``, let ``Q [D, d+1]`` be an orthonormal basis of the
+range of ``[W | b]`` (reduced QR, computed without gradient). ``G(h) = Q Q^T G(h)``, so
+:meth:`GroupingField.loss_features` returns ``g = Q^T W h + Q^T b`` (``[B, d+1]``), an isometric copy
+of the batch. Its gradients are exact too: a function of the batch's inner products has its gradient
+with respect to each ``G(h_b)`` in the span of the batch, i.e. in the range of ``Q``, so
+``dL/dW = Q dL/d(Q^T W)``. The loss then costs ``(d+1)/D`` of the full one. Rendering and export use
+``G(h)`` itself.
 """
 
 from __future__ import annotations
@@ -92,6 +103,21 @@ class GroupingField(nn.Module):
         if self.variant == "euclidean":
             return F.normalize(h, dim=-1)
         return project(h, self.curvature)
+
+    def loss_features(self, h: torch.Tensor) -> torch.Tensor:
+        """What the losses see for ray features ``h [B, d]``: :meth:`embed` of an isometric copy of
+        ``G(h)`` (``[B, d+2]`` or ``[B, d+1]`` with a linear head and ``d + 1 < D``, see the module
+        docstring; otherwise exactly :meth:`embed`). Inner products, norms and therefore every loss
+        value equal those of ``embed(h)`` up to rounding."""
+        if self.head_kind != "linear" or self.splat_dim + 1 >= self.feature_dim:
+            return self.embed(h)
+        lin = self.head
+        with torch.no_grad():  # an orthonormal basis of the head's range; no gradient through QR
+            q = torch.linalg.qr(torch.cat([lin.weight, lin.bias.unsqueeze(1)], dim=1), mode="reduced").Q
+        g = torch.addmm(q.transpose(0, 1) @ lin.bias, h, (q.transpose(0, 1) @ lin.weight).transpose(0, 1))
+        if self.variant == "euclidean":
+            return F.normalize(g, dim=-1)
+        return project(g, self.curvature)
 
     def forward(self, ids: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
         return self.embed(self.aggregate(self.u, ids, weights))

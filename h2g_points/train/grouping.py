@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from h2g_points.errors import InputError
 from h2g_points.layout import WorkDir
@@ -31,7 +32,7 @@ class RayPool:
     """The supervised rays of one view: top-K splat ids, normalised weights and leaf labels."""
 
     name: str
-    ids: torch.Tensor  # [P, K] int64 (-1 padding)
+    ids: torch.Tensor  # [P, K] int32 (-1 padding)
     weights: torch.Tensor  # [P, K] float32, rows sum to 1
     labels: torch.Tensor  # [P] int64 leaf labels of the view's forest
     forest: object  # h2g_points.train.losses.Forest
@@ -71,6 +72,7 @@ def build_ray_pools(scene, work: WorkDir, splats, cfg, generator: torch.Generato
             flat = flat[torch.sort(pick).values]
         ids_f = ids.reshape(-1, g.top_k)[flat]
         w_f = normalise_weights(weights.reshape(-1, g.top_k)[flat], ids_f).float()
+        ids_f = ids_f.to(torch.int32)  # half the memory of a pool (int64 from the rasteriser)
         forest = Forest.from_parents(torch.as_tensor(sup.parents, dtype=torch.int64), n_leaves)
         pools.append(RayPool(view.name, ids_f, w_f, labels.reshape(-1)[flat], forest, n_leaves))
     if not pools:
@@ -81,6 +83,17 @@ def build_ray_pools(scene, work: WorkDir, splats, cfg, generator: torch.Generato
             f"{work.root}: no training view has supervised rays with alpha >= {g.min_alpha}{hint}"
         )
     return pools
+
+
+def _scatter_rows(grad_h: torch.Tensor, local: torch.Tensor, w: torch.Tensor, n_rows: int) -> torch.Tensor:
+    """Gradient of ``h_b = sum_k w_bk table[local_bk]`` for the table's ``n_rows`` rows, from
+    ``grad_h [B, d]`` (``local == n_rows`` marks padding): one ``[B, d]`` scatter per contributor
+    slot ``k``, so no ``[B, K, d]`` temporary is made (embedding_bag's backward sorts the indices and
+    is ~10x slower here)."""
+    out = grad_h.new_zeros(n_rows + 1, grad_h.shape[1])
+    for k in range(local.shape[1]):
+        out.index_add_(0, local[:, k], grad_h * w[:, k : k + 1])
+    return out[:n_rows]
 
 
 def _splats_signature(splats) -> list[float]:
@@ -153,10 +166,29 @@ class GroupingTrainer:
         from h2g_points.train.losses import euclidean_loss, hierarchy_loss
 
         if self.cfg.grouping.variant == "euclidean":
-            return euclidean_loss(s, labels, pool.forest, self.cfg.loss, self.cfg.grouping.euclidean_temperature)
+            return euclidean_loss(
+                s, labels, pool.forest, self.cfg.loss, self.cfg.grouping.euclidean_temperature
+            )
         return hierarchy_loss(
             s, labels, pool.forest, self.cfg.loss, self.field.curvature, generator=self.generator
         )
+
+    def _touched_rows(self, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sorted unique splat ids of a batch ``ids [B, K]`` (-1 padding) and every entry's index into
+        them (padding -> ``R``, a zero row). A mark array over the N splats instead of a sort."""
+        n = self.field.num_splats
+        if getattr(self, "_present", None) is None or self._present.numel() != n:
+            self._present = torch.zeros(n, dtype=torch.bool)
+            self._local = torch.zeros(n, dtype=torch.int64)
+        flat = ids.reshape(-1).long()
+        valid = flat >= 0
+        present = self._present
+        present.zero_()
+        present[flat[valid]] = True
+        rows = torch.nonzero(present).squeeze(1)
+        self._local[rows] = torch.arange(rows.numel())
+        local = torch.where(valid, self._local[flat.clamp_min(0)], rows.numel())
+        return rows, local.reshape(ids.shape)
 
     def step(self) -> dict:
         g = self.cfg.grouping
@@ -168,19 +200,18 @@ class GroupingTrainer:
         )
         ids, w, labels = pool.ids[idx], pool.weights[idx], pool.labels[idx]
 
-        valid = ids >= 0
-        rows, inv = torch.unique(ids[valid], return_inverse=True)
-        local = torch.full_like(ids, rows.numel())
-        local[valid] = inv
+        rows, local = self._touched_rows(ids)
         field = self.field
-        sub = torch.cat([field.u.detach()[rows], field.u.new_zeros(1, field.splat_dim)]).requires_grad_(True)
-        s = field.embed(torch.nn.functional.embedding_bag(local, sub, per_sample_weights=w, mode="sum"))
+        with torch.no_grad():  # h = sum_k w_k u[id_k]; its gradient is scattered by hand below
+            h = F.embedding_bag(ids.clamp_min(0), field.u, per_sample_weights=w, mode="sum")
+        h.requires_grad_(True)
+        s = field.loss_features(h)
         total, parts = self.loss(s, labels, pool)
 
         if self.head_opt is not None:
             self.head_opt.zero_grad(set_to_none=True)
         total.backward()
-        grad_rows = sub.grad[:-1]
+        grad_rows = _scatter_rows(h.grad, local, w, rows.numel())
         head_grads = (
             [p.grad for p in field.head.parameters() if p.grad is not None] if field.head is not None else []
         )

@@ -336,6 +336,134 @@ def _fused_compact(f: _Fused, c, margin: float, dt: torch.dtype) -> Tensor:
     return F.relu(d.to(dt) - margin).square().mean()
 
 
+class _RayTerms(torch.autograd.Function):
+    """The ray-level terms of :func:`hierarchy_loss` with a hand-written backward: the same values as
+    :func:`_fused` + :func:`_fused_leaf` + :func:`_fused_compact` + the max-norm term (the reference,
+    which autograd differentiates), in a few passes over the batch.
+
+    ``forward(ss [B, D], inv [B], M, c, tau, margin, max_norm, use_leaf, use_compact, use_norm)
+    -> (leaf, compact, norm, prototypes [M, D+1])``. Values are formed in float64 as in :func:`_fused`
+    (the cancelling differences need it); gradients in ``ss``'s dtype. The backward is the exact
+    derivative of the mathematical expressions: the leaf angle ``theta = atan2(perp, radial)`` with
+    ``perp^2 = |ss|^2 - a^2``, ``radial = sqrt(c)(p0 a - s0 |ps|)``, ``a = ss . ps^``; the compactness
+    distance with the prototype detached; and the prototype ``p = S / (sqrt(c) n)``, ``S = (A, V)``
+    the sum of the leaf's rays, ``n^2 = A^2 - |V|^2``, whose gradient is
+    ``dL/dS = (g_p - c (g_p . p) J p) / (sqrt(c) n)`` (``J = diag(-1, 1, ..)``), so the gradient that
+    the root and LCA terms send to the prototypes reaches the rays without a graph through the
+    midpoint. ``c`` is a float here (a learnable curvature takes the autograd path).
+    """
+
+    @staticmethod
+    def forward(ctx, ss, inv, M, c, tau, margin, max_norm, use_leaf, use_compact, use_norm):
+        dt = ss.dtype
+        B = ss.shape[0]
+        sc = c**0.5
+        floor = lorentz.NORM_SQ_FLOOR
+        ss64 = ss.double()
+        r = torch.linalg.vector_norm(ss64, dim=-1).clamp_min_(floor**0.5)
+        r2 = r.square()
+        s0 = (1.0 / c + r2).sqrt_()
+        V = ss64.new_zeros(M, ss.shape[1]).index_add_(0, inv, ss64)
+        nV = lorentz._norm(V)
+        vhat = V / nV.unsqueeze(1)
+        a = ss64 @ vhat.transpose(0, 1)  # [B, M]
+        a_own = a.gather(1, inv.unsqueeze(1)).squeeze(1)
+        A = s0.new_zeros(M).index_add_(0, inv, s0)
+        gap = s0.new_zeros(M).index_add_(0, inv, (1.0 / c) / (s0 + r) + (r - a_own).clamp_min_(0))
+        scale = 1.0 / (sc * lorentz._safe_sqrt(gap * (A + nV)))
+        p0, rp = A * scale, nV * scale
+        ps = V * scale.unsqueeze(1)
+        zero = ss.new_zeros(())
+        saved = {"dt": dt, "c": c, "M": M, "B": B, "tau": tau}
+        leaf = zero
+        if use_leaf and M >= 2:
+            # the two cancelling differences in float64, the rest in the batch's dtype
+            perp_sq = a.square().neg_().add_(r2.unsqueeze(1)).clamp_min_(floor)
+            radial = (a * (sc * p0)).sub_(torch.outer(sc * s0, rp)).to(dt)
+            free = perp_sq > floor  # where the clamp holds perp, it has no gradient
+            perp = perp_sq.sqrt_().to(dt)
+            a_t, rp_t, p0_t = a.to(dt), rp.to(dt), p0.to(dt)
+            rel = lorentz.PAIRWISE_COINCIDENT_REL[dt]
+            coincident = (a_t - rp_t).square_().addcmul_(perp, perp) <= (rel * p0_t).square()
+            inv_perp = torch.where(free, perp.reciprocal(), 0.0)
+            theta = torch.atan2(perp, radial).masked_fill_(coincident, 0.0)
+            logp = torch.log_softmax(theta.mul_(-1.0 / tau), dim=1)
+            leaf = -logp.gather(1, inv.unsqueeze(1)).mean()
+            saved.update(logp=logp, perp=perp, radial=radial, coincident=coincident, inv_perp=inv_perp, a=a_t)
+        comp = zero
+        if use_compact:
+            z = (c * (s0 * p0.index_select(0, inv) - a_own * rp.index_select(0, inv)) - 1.0).clamp_min_(0)
+            u = lorentz._safe_sqrt(0.5 * z)
+            d = 2.0 * torch.asinh(u) / sc
+            excess = F.relu(d.to(dt) - margin)
+            comp = excess.square().mean()
+            dd_dz = torch.where(u > floor**0.5, 1.0 / (2.0 * sc * u * (1.0 + u.square()).sqrt()), 0.0)
+            saved.update(comp_excess=excess, dd_dz=dd_dz.to(dt))
+        norm = zero
+        if use_norm:
+            excess = F.relu(torch.asinh(sc * r) / sc - max_norm)
+            norm = excess.square().mean().to(dt)
+            saved.update(norm_excess=excess.to(dt))
+        saved.update(
+            r=r.to(dt),
+            s0=s0.to(dt),
+            vhat=vhat.to(dt),
+            p0=p0.to(dt),
+            rp=rp.to(dt),
+            scale=scale.to(dt),
+            ps=ps.to(dt),
+        )
+        ctx.saved = saved
+        ctx.save_for_backward(ss, inv)
+        return leaf, comp, norm, torch.cat([p0.unsqueeze(1), ps], dim=1).to(dt)
+
+    @staticmethod
+    def backward(ctx, g_leaf, g_comp, g_norm, g_protos):
+        ss, inv = ctx.saved_tensors
+        S = ctx.saved
+        dt, c, M, B = S["dt"], S["c"], S["M"], S["B"]
+        sc = c**0.5
+        r, s0, vhat, p0, rp = S["r"], S["s0"], S["vhat"], S["p0"], S["rp"]
+        coef = ss.new_zeros(B)  # the gradient's component along ss_b
+        g_a = ss.new_zeros(B, M)  # dL/da where a passes gradient to the rays and to the prototypes
+        g_p0 = g_protos[:, 0].to(dt) if g_protos is not None else ss.new_zeros(M)
+        g_ps = g_protos[:, 1:].to(dt) if g_protos is not None else ss.new_zeros(M, ss.shape[1])
+        g_rp = ss.new_zeros(M)
+        if "logp" in S and g_leaf is not None:
+            G = S["logp"].exp()  # softmax
+            G.scatter_add_(1, inv.unsqueeze(1), G.new_full((B, 1), -1.0))
+            perp, radial, a = S["perp"], S["radial"], S["a"]
+            den = perp.square().addcmul_(radial, radial).clamp_min_(lorentz.NORM_SQ_FLOOR)
+            G.mul_(g_leaf.to(dt) * (-1.0 / (S["tau"] * B))).div_(den).masked_fill_(S["coincident"], 0.0)
+            GE = G * radial  # dL/dperp
+            GF = G.mul_(perp).neg_()  # dL/dradial
+            GEp = GE.mul_(S["inv_perp"])  # dL/dperp / perp
+            torch.addcmul(GF * (sc * p0), GEp, a, value=-1.0, out=g_a)  # d perp/da = -a/perp
+            coef += GEp.sum(1)  # d perp/d ss = ss / perp through |ss|^2
+            coef -= (GF @ rp) * (sc / s0)
+            g_p0 = g_p0 + sc * (GF * a).sum(0)
+            g_rp -= sc * (s0 @ GF)
+        # through the prototypes: p = (p0, ps), ps = rp vhat, p = S / (sqrt(c) n)
+        g_vhat = g_a.transpose(0, 1) @ ss  # [M, D]
+        g_vhat -= (g_vhat * vhat).sum(1, keepdim=True) * vhat
+        g_ps = (
+            g_ps + g_rp.unsqueeze(1) * vhat + g_vhat / rp.clamp_min(lorentz.NORM_SQ_FLOOR**0.5).unsqueeze(1)
+        )
+        ps, scale = S["ps"], S["scale"]
+        k = g_p0 * p0 + (g_ps * ps).sum(1)
+        g_A = scale * (g_p0 - c * k * p0)
+        g_V = scale.unsqueeze(1) * (g_ps + (c * k).unsqueeze(1) * ps)
+        coef += g_A.index_select(0, inv) / s0
+        if "comp_excess" in S and g_comp is not None:  # the prototype is detached here
+            gz = (g_comp.to(dt) * 2.0 / B) * S["comp_excess"] * S["dd_dz"]
+            coef += gz * c * p0.index_select(0, inv) / s0
+            g_a.scatter_add_(1, inv.unsqueeze(1), (-c * gz * rp.index_select(0, inv)).unsqueeze(1))
+        if "norm_excess" in S and g_norm is not None:
+            coef += (g_norm.to(dt) * 2.0 / B) * S["norm_excess"] / ((1.0 + c * r.square()).sqrt() * r)
+        g_ss = torch.addmm(g_V.index_select(0, inv), g_a, vhat).addcmul_(coef.unsqueeze(1), ss)
+        return g_ss, None, None, None, None, None, None, None, None, None
+
+
 def _root_loss(
     rays: _Rays | None, protos: BatchPrototypes, forest: Forest, c, tau: float, centroid: str
 ) -> Tensor | None:
@@ -494,13 +622,34 @@ def hierarchy_loss(
     standalone term functions compute the same values separately (the tests hold them equal).
     """
     _check_batch(s, leaf_labels, forest.n_leaves)
-    rays = _rays(s)
-    fused = _fused(rays, leaf_labels, c)
-    protos = fused.protos
     zero = s.new_zeros(())
-    leaf = _fused_leaf(fused, c, cfg.tau_leaf, s.dtype) if cfg.use_leaf else None
-    leaf = zero if leaf is None else leaf
-    comp = _fused_compact(fused, c, cfg.compact_margin, s.dtype) if cfg.use_compact else zero
+    if isinstance(c, Tensor) and c.requires_grad:  # a learnable curvature: autograd through the reference
+        rays = _rays(s)
+        fused = _fused(rays, leaf_labels, c)
+        protos = fused.protos
+        leaf = _fused_leaf(fused, c, cfg.tau_leaf, s.dtype) if cfg.use_leaf else None
+        leaf = zero if leaf is None else leaf
+        comp = _fused_compact(fused, c, cfg.compact_margin, s.dtype) if cfg.use_compact else zero
+        norm = zero
+        if cfg.norm_weight > 0:
+            sc = lorentz._curv(c, fused.r).sqrt()
+            norm = F.relu(torch.asinh(sc * fused.r) / sc - cfg.max_norm).square().mean().to(s.dtype)
+    else:  # the same values with a hand-written backward (_RayTerms)
+        leaves, inv, counts = torch.unique(leaf_labels.long(), return_inverse=True, return_counts=True)
+        leaf, comp, norm, p = _RayTerms.apply(
+            s[:, 1:],
+            inv,
+            int(leaves.numel()),
+            float(c),
+            cfg.tau_leaf,
+            cfg.compact_margin,
+            cfg.max_norm,
+            cfg.use_leaf,
+            cfg.use_compact,
+            cfg.norm_weight > 0,
+        )
+        protos = BatchPrototypes(leaves, inv, p, counts)
+        rays = _rays(s) if cfg.use_root and cfg.root_centroid == "rays" else None
     root = _root_loss(rays, protos, forest, c, cfg.tau_root, cfg.root_centroid) if cfg.use_root else None
     root = zero if root is None else root
     n_trip = 0
@@ -510,10 +659,6 @@ def hierarchy_loss(
         n_trip = int(trip.shape[0])
         if n_trip:
             lca = lca_order_loss(protos.prototypes, trip, c, cfg.tau_lca)
-    norm = zero
-    if cfg.norm_weight > 0:
-        sc = lorentz._curv(c, fused.r).sqrt()
-        norm = F.relu(torch.asinh(sc * fused.r) / sc - cfg.max_norm).square().mean().to(s.dtype)
     hier = cfg.leaf_weight * leaf + cfg.root_weight * root + cfg.compact_weight * comp + cfg.lca_weight * lca
     total = cfg.hierarchy_weight * hier + cfg.norm_weight * norm
     if s.requires_grad and not total.requires_grad:  # every term 0: keep backward() working
