@@ -44,10 +44,34 @@ def add_config_args(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def add_scene_args(parser: argparse.ArgumentParser) -> None:
+    """Scene-loading shortcuts for verbs that read a COLMAP scene (they set ``scene.*`` config keys)."""
+    parser.add_argument(
+        "--skip-missing",
+        action="store_true",
+        help="go on without images that the COLMAP model lists but images/ lacks (scene.skip_missing)",
+    )
+    parser.add_argument(
+        "--max-side",
+        type=int,
+        default=None,
+        dest="scene_max_side",
+        metavar="PX",
+        help="resize views so that the longer side is at most PX pixels (scene.max_side)",
+    )
+
+
 def config_from_args(args: argparse.Namespace):
     from h2g_points.config import load_config
 
-    cfg = load_config(getattr(args, "config", None), getattr(args, "overrides", None))
+    overrides = list(getattr(args, "overrides", None) or [])
+    if getattr(args, "skip_missing", False):
+        overrides.append("scene.skip_missing=true")
+    if getattr(args, "scene_max_side", None) is not None:
+        if args.scene_max_side < 0:
+            raise InputError(f"--max-side: expected a number of pixels >= 0, got {args.scene_max_side}")
+        overrides.append(f"scene.max_side={args.scene_max_side}")
+    cfg = load_config(getattr(args, "config", None), overrides)
     if cfg.num_threads > 0:
         import torch
 

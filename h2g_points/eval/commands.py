@@ -4,7 +4,7 @@ from __future__ import annotations
 
 
 def register(sub) -> None:
-    from h2g_points.cli import add_config_args
+    from h2g_points.cli import add_config_args, add_scene_args
 
     p = sub.add_parser("eval", help="3D Completeness, group recall and 3D point metrics against ground truth")
     p.add_argument("out", metavar="OUT", help="output folder written by 'export'")
@@ -21,6 +21,7 @@ def register(sub) -> None:
         help="GARField layout: 4x4 JSON from its camera space to the COLMAP frame",
     )
     add_config_args(p)
+    add_scene_args(p)
     p.set_defaults(func=_eval)
 
 

@@ -6,7 +6,7 @@ from h2g_points.errors import InputError
 
 
 def register(sub) -> None:
-    from h2g_points.cli import add_config_args
+    from h2g_points.cli import add_config_args, add_scene_args
 
     p = sub.add_parser("export", help="features -> hierarchy of groups -> labelled per-level PLY files")
     p.add_argument("work", metavar="WORK", help="work folder of a trained scene")
@@ -23,6 +23,7 @@ def register(sub) -> None:
     p.add_argument("out", metavar="OUT", help="output folder written by 'export'")
     p.add_argument("--views", choices=["all", "held-out", "train"], default="all")
     add_config_args(p)
+    add_scene_args(p)
     p.set_defaults(func=_render_levels)
 
     p = sub.add_parser("view", help="open3d viewer of the labelled point cloud (needs the 'viewer' extra)")

@@ -6,12 +6,13 @@ from pathlib import Path
 
 
 def register(sub) -> None:
-    from h2g_points.cli import add_config_args
+    from h2g_points.cli import add_config_args, add_scene_args
 
     p = sub.add_parser("supervise", help="2D hierarchy supervision per image: proposals, leaves, trees")
     p.add_argument("scene", metavar="SCENE", help="scene folder (images/ and sparse/0/)")
     p.add_argument("--work", required=True, metavar="WORK", help="work folder (created if missing)")
     add_config_args(p)
+    add_scene_args(p)
     p.set_defaults(func=_supervise)
 
 

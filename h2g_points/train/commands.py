@@ -4,7 +4,7 @@ from __future__ import annotations
 
 
 def register(sub) -> None:
-    from h2g_points.cli import add_config_args
+    from h2g_points.cli import add_config_args, add_scene_args
 
     p = sub.add_parser("train", help="train the colour stage and the hyperbolic grouping stage")
     p.add_argument("scene", metavar="SCENE", help="scene folder (images/ and sparse/0/)")
@@ -12,6 +12,7 @@ def register(sub) -> None:
     p.add_argument("--stage", choices=["all", "colour", "grouping"], default="all")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     add_config_args(p)
+    add_scene_args(p)
     p.set_defaults(func=_train)
 
     p = sub.add_parser("run", help="supervise, train, export and render levels in one go")
@@ -21,6 +22,7 @@ def register(sub) -> None:
         "--resume", action="store_true", help="reuse finished stages and continue from checkpoints"
     )
     add_config_args(p)
+    add_scene_args(p)
     p.set_defaults(func=_run)
 
 
