@@ -52,3 +52,20 @@ def test_bad_config_is_one_line_and_exit_2(tmp_path):
 def test_unknown_verb_exits_2():
     r = run_cli("frobnicate")
     assert r.returncode == 2 and "Traceback" not in r.stderr
+
+
+@pytest.mark.slow
+def test_skip_missing_from_the_cli(tmp_path):
+    from h2g_points.scene.synth import make_synthetic_scene
+
+    scene = tmp_path / "scene"
+    make_synthetic_scene(scene, preset="tabletop", seed=1, views=4, size=(64, 48), oracle=False)
+    missing = sorted((scene / "images").iterdir())[1]
+    missing.unlink()
+    args = ["supervise", str(scene), "--work", str(tmp_path / "w"), "--set", "supervision.workers=1"]
+    r = run_cli(*args)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert missing.name in r.stderr and r.stderr.count("\n") == 1
+    r = run_cli(*args, "--skip-missing")
+    assert r.returncode == 0, r.stderr
+    assert len(list((tmp_path / "w" / "supervision").glob("*.npz"))) == 3
