@@ -181,3 +181,66 @@ def test_touched_rows_equal_unique():
         assert torch.equal(rows, want_rows)
         assert torch.equal(local[ids >= 0], want_inv)
         assert bool((local[ids < 0] == rows.numel()).all())
+
+
+# -- the compiled kernels against the torch code they replace (skipped when the core is not built) --
+
+needs_core = pytest.mark.skipif(
+    __import__("h2g_points.train._kernels", fromlist=["core"]).core() is None,
+    reason="h2g_points.train._grouping_core is not built",
+)
+
+
+def _both_paths(monkeypatch, fn):
+    """fn() with the compiled kernels, then with the torch fallback."""
+    monkeypatch.setenv("H2G_GROUPING_CORE", "1")
+    a = fn()
+    monkeypatch.setenv("H2G_GROUPING_CORE", "0")
+    b = fn()
+    return a, b
+
+
+@needs_core
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_leaf_kernel_equals_torch_path(monkeypatch, dtype):
+    ss, inv = _batch(500, 12, 9, 5, dtype, scale=1.5)
+    ss[7] = ss[8]
+    inv[8] = inv[7]
+    w = torch.randn(9, 13, generator=torch.Generator().manual_seed(2), dtype=dtype)
+
+    def run():
+        x = ss.clone().requires_grad_(True)
+        out = Lm._RayTerms.apply(x, inv, 9, 0.9, 0.22, 0.25, 4.0, True, True, True)
+        (out[0] * 0.8 + out[1] + (out[3] * w).sum()).backward()
+        return out[0].detach(), x.grad
+
+    (la, ga), (lb, gb) = _both_paths(monkeypatch, run)
+    tol = dict(rtol=2e-5, atol=1e-6) if dtype == torch.float32 else dict(rtol=1e-11, atol=1e-12)
+    torch.testing.assert_close(la, lb, **tol)
+    torch.testing.assert_close(ga, gb, **tol)
+
+
+@needs_core
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_scatter_and_adam_kernels_equal_torch_path(monkeypatch, dtype):
+    from h2g_points.train.optim import RowSparseAdam
+
+    g = torch.Generator().manual_seed(3)
+    local = torch.randint(41, (64, 5), generator=g)  # 40 = padding
+    w = torch.rand(64, 5, generator=g, dtype=dtype)
+    gh = torch.randn(64, 7, generator=g, dtype=dtype)
+    a, b = _both_paths(monkeypatch, lambda: _scatter_rows(gh, local, w, 40))
+    torch.testing.assert_close(a, b)
+
+    def adam():
+        p = torch.randn(50, 7, generator=torch.Generator().manual_seed(4), dtype=dtype)
+        opt = RowSparseAdam(p, weight_decay=0.01)
+        gg = torch.Generator().manual_seed(5)
+        for _ in range(6):
+            rows = torch.unique(torch.randint(50, (20,), generator=gg))
+            opt.step(rows, torch.randn(rows.numel(), 7, generator=gg, dtype=dtype), 0.05)
+        return p, opt.exp_avg, opt.exp_avg_sq, opt.row_steps
+
+    for x, y in zip(*_both_paths(monkeypatch, adam)):
+        tol = dict(rtol=1e-5, atol=2e-6) if dtype == torch.float32 else dict(rtol=1e-12, atol=1e-14)
+        torch.testing.assert_close(x, y, **tol)

@@ -50,6 +50,10 @@ class GroupingConfig:
     rays_per_iter: int = 8192
     lr: float = 1e-3
     lr_final: float = 1e-4
+    splat_lr_scale: float = 1.0
+    """The per-splat table's learning rate is ``lr`` (and ``lr_final``) times this; the head's is ``lr``.
+    The paper's rates are for a hash grid that every batch updates; a splat's row is updated only
+    when a batch of its views draws one of its rays, ~1/views of the steps."""
     warmup: int = 1000
     weight_decay: float = 1e-6
     grad_clip: float = 1.0

@@ -87,13 +87,12 @@ def build_ray_pools(scene, work: WorkDir, splats, cfg, generator: torch.Generato
 
 def _scatter_rows(grad_h: torch.Tensor, local: torch.Tensor, w: torch.Tensor, n_rows: int) -> torch.Tensor:
     """Gradient of ``h_b = sum_k w_bk table[local_bk]`` for the table's ``n_rows`` rows, from
-    ``grad_h [B, d]`` (``local == n_rows`` marks padding): one ``[B, d]`` scatter per contributor
-    slot ``k``, so no ``[B, K, d]`` temporary is made (embedding_bag's backward sorts the indices and
-    is ~10x slower here)."""
-    out = grad_h.new_zeros(n_rows + 1, grad_h.shape[1])
-    for k in range(local.shape[1]):
-        out.index_add_(0, local[:, k], grad_h * w[:, k : k + 1])
-    return out[:n_rows]
+    ``grad_h [B, d]`` (``local == n_rows`` marks padding). Compiled kernel, or one ``[B, d]`` scatter
+    per contributor slot ``k`` (no ``[B, K, d]`` temporary; embedding_bag's backward sorts the indices
+    and is ~10x slower here)."""
+    from h2g_points.train._kernels import scatter_rows
+
+    return scatter_rows(grad_h, local, w, n_rows)
 
 
 def _splats_signature(splats) -> list[float]:
@@ -175,20 +174,20 @@ class GroupingTrainer:
 
     def _touched_rows(self, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Sorted unique splat ids of a batch ``ids [B, K]`` (-1 padding) and every entry's index into
-        them (padding -> ``R``, a zero row). A mark array over the N splats instead of a sort."""
+        them (padding -> ``R``, past the last row). A mark array over the N splats instead of a sort."""
         n = self.field.num_splats
-        if getattr(self, "_present", None) is None or self._present.numel() != n:
-            self._present = torch.zeros(n, dtype=torch.bool)
-            self._local = torch.zeros(n, dtype=torch.int64)
+        if getattr(self, "_present", None) is None or self._present.numel() != n + 1:
+            self._present = torch.zeros(n + 1, dtype=torch.bool)  # slot n: padding
+            self._local = torch.zeros(n + 1, dtype=torch.int64)
         flat = ids.reshape(-1).long()
-        valid = flat >= 0
+        flat = torch.where(flat >= 0, flat, n)
         present = self._present
         present.zero_()
-        present[flat[valid]] = True
-        rows = torch.nonzero(present).squeeze(1)
-        self._local[rows] = torch.arange(rows.numel())
-        local = torch.where(valid, self._local[flat.clamp_min(0)], rows.numel())
-        return rows, local.reshape(ids.shape)
+        present.index_fill_(0, flat, True)
+        rows = torch.nonzero(present[:n]).squeeze(1)
+        self._local.index_copy_(0, rows, torch.arange(rows.numel()))
+        self._local[n] = rows.numel()
+        return rows, self._local.index_select(0, flat).reshape(ids.shape)
 
     def step(self) -> dict:
         g = self.cfg.grouping
@@ -198,7 +197,7 @@ class GroupingTrainer:
         idx = torch.randint(
             pool.labels.numel(), (min(g.rays_per_iter, pool.labels.numel()),), generator=self.generator
         )
-        ids, w, labels = pool.ids[idx], pool.weights[idx], pool.labels[idx]
+        ids, w, labels = (t.index_select(0, idx) for t in (pool.ids, pool.weights, pool.labels))
 
         rows, local = self._touched_rows(ids)
         field = self.field
@@ -223,7 +222,7 @@ class GroupingTrainer:
             for gr in head_grads:
                 gr.mul_(scale)
         lr = lr_at(self.iteration, g.lr, g.lr_final, g.warmup, g.iterations)
-        self.row_opt.step(rows, grad_rows, lr)
+        self.row_opt.step(rows, grad_rows, lr * g.splat_lr_scale)
         if self.head_opt is not None:
             for group in self.head_opt.param_groups:
                 group["lr"] = lr

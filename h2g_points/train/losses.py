@@ -376,7 +376,16 @@ class _RayTerms(torch.autograd.Function):
         zero = ss.new_zeros(())
         saved = {"dt": dt, "c": c, "M": M, "B": B, "tau": tau}
         leaf = zero
+        kernel = None
         if use_leaf and M >= 2:
+            from h2g_points.train._kernels import leaf_angle
+
+            rel = lorentz.PAIRWISE_COINCIDENT_REL[dt]
+            kernel = leaf_angle(a, r2, s0, p0, rp, inv, c, tau, rel, dt, ctx.needs_input_grad[0])
+        if kernel is not None:  # compiled: the value and, for an upstream 1, the gradient pieces
+            leaf = ss.new_tensor(kernel[0])
+            saved.update(leaf_kernel=kernel[1:])
+        elif use_leaf and M >= 2:
             # the two cancelling differences in float64, the rest in the batch's dtype
             perp_sq = a.square().neg_().add_(r2.unsqueeze(1)).clamp_min_(floor)
             radial = (a * (sc * p0)).sub_(torch.outer(sc * s0, rp)).to(dt)
@@ -429,6 +438,13 @@ class _RayTerms(torch.autograd.Function):
         g_p0 = g_protos[:, 0].to(dt) if g_protos is not None else ss.new_zeros(M)
         g_ps = g_protos[:, 1:].to(dt) if g_protos is not None else ss.new_zeros(M, ss.shape[1])
         g_rp = ss.new_zeros(M)
+        if "leaf_kernel" in S and g_leaf is not None:
+            k_a, k_coef, k_p0, k_rp = S["leaf_kernel"]
+            gl = g_leaf.to(dt)
+            g_a = k_a * gl
+            coef = k_coef * gl
+            g_p0 = g_p0 + k_p0 * gl
+            g_rp = k_rp * gl
         if "logp" in S and g_leaf is not None:
             G = S["logp"].exp()  # softmax
             G.scatter_add_(1, inv.unsqueeze(1), G.new_full((B, 1), -1.0))

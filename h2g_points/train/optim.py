@@ -50,21 +50,38 @@ class RowSparseAdam:
 
     @torch.no_grad()
     def step(self, rows: torch.Tensor, grad_rows: torch.Tensor, lr: float) -> None:
+        from h2g_points.train._kernels import row_adam
+
         b1, b2 = self.beta1, self.beta2
-        steps = self.row_steps[rows] + 1
-        self.row_steps[rows] = steps
-        m = self.exp_avg[rows].mul_(b1).add_(grad_rows, alpha=1 - b1)
-        v = self.exp_avg_sq[rows].mul_(b2).addcmul_(grad_rows, grad_rows, value=1 - b2)
-        self.exp_avg[rows] = m
-        self.exp_avg_sq[rows] = v
-        steps_f = steps.to(grad_rows.dtype)[:, None]
+        if row_adam(
+            self.param,
+            self.exp_avg,
+            self.exp_avg_sq,
+            self.row_steps,
+            rows,
+            grad_rows,
+            lr,
+            b1,
+            b2,
+            self.eps,
+            self.weight_decay,
+        ):
+            return
+        steps = self.row_steps.index_select(0, rows).add_(1)
+        self.row_steps.index_copy_(0, rows, steps)
+        m = self.exp_avg.index_select(0, rows).mul_(b1).add_(grad_rows, alpha=1 - b1)
+        v = self.exp_avg_sq.index_select(0, rows).mul_(b2).addcmul_(grad_rows, grad_rows, value=1 - b2)
+        self.exp_avg.index_copy_(0, rows, m)
+        self.exp_avg_sq.index_copy_(0, rows, v)
+        steps_f = steps.to(grad_rows.dtype)
         bc1 = 1 - b1**steps_f
         bc2 = 1 - b2**steps_f
-        denom = (v / bc2).sqrt_().add_(self.eps)
-        update = (m / bc1).div_(denom)
+        # m / bc1 / (sqrt(v / bc2) + eps), in place on the copies (as torch's Adam: sqrt(v) / sqrt(bc2))
+        denom = v.sqrt_().div_(bc2.sqrt_().unsqueeze(1)).add_(self.eps)
+        update = m.div_(bc1.unsqueeze(1)).div_(denom)
         p = self.param.data
         if self.weight_decay:
-            update.add_(p[rows], alpha=self.weight_decay)
+            update.add_(p.index_select(0, rows), alpha=self.weight_decay)
         p.index_add_(0, rows, update, alpha=-lr)
 
     def state_dict(self) -> dict:
