@@ -264,6 +264,9 @@ double leaf_angle_py(const Arr<double>& a, const Arr<double>& r2, const Arr<doub
         check(g_p0, {M}, "g_p0");
         check(g_rp, {M}, "g_rp");
     }
+    const int64_t* pi = inv.data();
+    for (py::ssize_t b = 0; b < B; ++b)
+        if (pi[b] < 0 || pi[b] >= M) throw std::invalid_argument("_grouping_core: inv out of range");
     const double* pa = a.data();
     const double *pr2 = r2.data(), *ps0 = s0.data(), *pp0 = p0.data(), *prp = rp.data();
     const int64_t* pinv = inv.data();
