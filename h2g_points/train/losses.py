@@ -359,11 +359,11 @@ class _RayTerms(torch.autograd.Function):
         B = ss.shape[0]
         sc = c**0.5
         floor = lorentz.NORM_SQ_FLOOR
-        ss64 = ss.double()
-        r = torch.linalg.vector_norm(ss64, dim=-1).clamp_min_(floor**0.5)
+        from h2g_points.train._kernels import ray_stats
+
+        ss64, r, V = ray_stats(ss, inv, M)
         r2 = r.square()
         s0 = (1.0 / c + r2).sqrt_()
-        V = ss64.new_zeros(M, ss.shape[1]).index_add_(0, inv, ss64)
         nV = lorentz._norm(V)
         vhat = V / nV.unsqueeze(1)
         a = ss64 @ vhat.transpose(0, 1)  # [B, M]

@@ -9,6 +9,7 @@
 //   leaf_angle   a [B,M] f64, r2 [B], s0 [B], p0 [M], rp [M] (f64), inv [B] i64
 //                -> mean over rays of -log softmax_m(-theta(p_m, s_b) / tau)[inv_b], and for an
 //                upstream gradient of 1: g_a [B,M], coef [B] (along ss_b), g_p0 [M], g_rp [M]
+//   ray_stats    ss [B,D] -> ss64 [B,D] f64, |ss_b| [B] f64, per-leaf sums V [M,D] f64
 //   scatter_rows grad_h [B,d], local [B,K] i64 (R = padding), w [B,K] -> out [R,d] (accumulated)
 //   row_adam     Adam with decoupled weight decay on the rows `rows` of param [N,d] (in place)
 //
@@ -184,6 +185,28 @@ double leaf_angle(int64_t B, int64_t M, const double* a, const double* r2, const
     return total / double(B);
 }
 
+// One pass over the batch: ss64 = double(ss) [B,D], r = |ss_b| [B] (floored at sqrt(NORM_SQ_FLOOR)),
+// V[m] = sum of ss_b over the rays of leaf m [M,D] (float64 sums, in ray order).
+template <typename T>
+void ray_stats(int64_t B, int64_t D, int64_t M, const T* ss, const int64_t* inv, double* ss64, double* r, double* V) {
+    std::fill(V, V + M * D, 0.0);
+    const double rmin = std::sqrt(NORM_SQ_FLOOR);
+    for (int64_t b = 0; b < B; ++b) {
+        const T* x = ss + b * D;
+        double* y = ss64 + b * D;
+        double* v = V + inv[b] * D;
+        double sq = 0.0;
+#pragma omp simd reduction(+ : sq)
+        for (int64_t j = 0; j < D; ++j) {
+            const double e = double(x[j]);
+            y[j] = e;
+            v[j] += e;
+            sq += e * e;
+        }
+        r[b] = std::max(std::sqrt(sq), rmin);
+    }
+}
+
 template <typename T>
 void scatter_rows(int64_t B, int64_t K, int64_t d, const T* grad_h, const int64_t* local, const T* w, int64_t R,
                   T* out) {
@@ -277,6 +300,23 @@ double leaf_angle_py(const Arr<double>& a, const Arr<double>& r2, const Arr<doub
 }
 
 template <typename T>
+void ray_stats_py(const Arr<T>& ss, const Arr<int64_t>& inv, Arr<double> ss64, Arr<double> r, Arr<double> V) {
+    const py::ssize_t B = ss.shape(0), D = ss.ndim() == 2 ? ss.shape(1) : -1, M = V.shape(0);
+    check(ss, {B, D}, "ss");
+    check(inv, {B}, "inv");
+    check(ss64, {B, D}, "ss64");
+    check(r, {B}, "r");
+    check(V, {M, D}, "V");
+    const int64_t* pi = inv.data();
+    for (py::ssize_t b = 0; b < B; ++b)
+        if (pi[b] < 0 || pi[b] >= M) throw std::invalid_argument("_grouping_core: inv out of range");
+    const T* x = ss.data();
+    double *y = ss64.mutable_data(), *pr = r.mutable_data(), *pv = V.mutable_data();
+    py::gil_scoped_release release;
+    ray_stats<T>(B, D, M, x, pi, y, pr, pv);
+}
+
+template <typename T>
 void scatter_rows_py(const Arr<T>& grad_h, const Arr<int64_t>& local, const Arr<T>& w, Arr<T> out) {
     const py::ssize_t B = grad_h.shape(0), d = grad_h.ndim() == 2 ? grad_h.shape(1) : -1;
     const py::ssize_t K = local.ndim() == 2 ? local.shape(1) : -1;
@@ -325,6 +365,8 @@ PYBIND11_MODULE(_grouping_core, mod) {
             S("tau"), S("rel"), S("grad"), A("g_a"), A("coef"), A("g_p0"), A("g_rp"), S("threads"));
     mod.def("leaf_angle_f64", &leaf_angle_py<double>, A("a"), A("r2"), A("s0"), A("p0"), A("rp"), A("inv"), S("c"),
             S("tau"), S("rel"), S("grad"), A("g_a"), A("coef"), A("g_p0"), A("g_rp"), S("threads"));
+    mod.def("ray_stats_f32", &ray_stats_py<float>, A("ss"), A("inv"), A("ss64"), A("r"), A("V"));
+    mod.def("ray_stats_f64", &ray_stats_py<double>, A("ss"), A("inv"), A("ss64"), A("r"), A("V"));
     mod.def("scatter_rows_f32", &scatter_rows_py<float>, A("grad_h"), A("local"), A("w"), A("out"));
     mod.def("scatter_rows_f64", &scatter_rows_py<double>, A("grad_h"), A("local"), A("w"), A("out"));
     mod.def("row_adam_f32", &row_adam_py<float>, A("param"), A("exp_avg"), A("exp_avg_sq"), A("row_steps"),
