@@ -42,8 +42,8 @@ colour: {iterations: 3000, image_scale: 0.5, ssim_weight: 0.2, lr_means: 0.00016
   densify_grad_threshold: 0.001, densify_max_growth: 0.25, prune_opacity: 0.005, max_splats: 300000, checkpoint_every: 1000,
   eval_every: 0}
 grouping: {feature_dim: 256, curvature: 1.0, iterations: 20000, rays_per_iter: 8192, lr: 0.001, lr_final: 0.0001,
-  splat_lr_scale: 1.0, warmup: 1000, weight_decay: 1.0e-06, grad_clip: 1.0, top_k: 8, min_alpha: 0.5,
-  head: none, splat_dim: 0, pool_per_view: 65536, init_std: 0.1, variant: hyperbolic, euclidean_temperature: 0.1,
+  splat_lr_scale: 10.0, warmup: 1000, weight_decay: 1.0e-06, grad_clip: 1.0, top_k: 8, min_alpha: 0.5,
+  head: linear, splat_dim: 32, pool_per_view: 65536, init_std: 0.01, variant: hyperbolic, euclidean_temperature: 0.1,
   checkpoint_every: 2000}
 loss: {hierarchy_weight: 0.5, leaf_weight: 1.0, root_weight: 2.0, compact_weight: 1.0, lca_weight: 0.05,
   norm_weight: 0.1, tau_leaf: 0.22, tau_root: 0.2, tau_lca: 0.5, compact_margin: 0.25, max_norm: 4.0,

@@ -41,7 +41,13 @@ class ColourConfig:
 
 @dataclass
 class GroupingConfig:
-    """Stage 2: per-splat tangent features trained with the hierarchy losses."""
+    """Stage 2: per-splat tangent features trained with the hierarchy losses.
+
+    The paper's values where it gives them (D = 256, 20k iterations of 8192 rays, Adam 1e-3 -> 1e-4
+    with 1000 warm-up steps, weight decay 1e-6, clipping at 1.0). The rest was chosen on a synthetic
+    tabletop scene (16 views, oracle and builtin supervision) by 3D Completeness; the measurements are
+    in the training field notes (docs) and the defaults' docstrings below.
+    """
 
     feature_dim: int = 256
     curvature: float = 1.0
@@ -50,24 +56,32 @@ class GroupingConfig:
     rays_per_iter: int = 8192
     lr: float = 1e-3
     lr_final: float = 1e-4
-    splat_lr_scale: float = 1.0
+    splat_lr_scale: float = 10.0
     """The per-splat table's learning rate is ``lr`` (and ``lr_final``) times this; the head's is ``lr``.
     The paper's rates are for a hash grid that every batch updates; a splat's row is updated only
-    when a batch of its views draws one of its rays, ~1/views of the steps."""
+    when a batch of its views draws one of its rays, ~1/views of the steps, so at 1x the features
+    barely leave their initialisation (synthetic scene, 2000 iterations: 3D Completeness 0.51 at 1x,
+    0.60 at 10x, 0.62 at 30x, the feature radius growing from 0.3 to 1.2 and 1.4)."""
     warmup: int = 1000
     weight_decay: float = 1e-6
     grad_clip: float = 1.0
     top_k: int = 8
-    """Contributors per ray (the paper's high-weight sample set)."""
+    """Contributors per ray (the paper's high-weight sample set; 4 and 16 measured no better)."""
     min_alpha: float = 0.5
     """Rays are sampled among labelled pixels whose rendered alpha is at least this."""
-    head: str = "none"
-    """Projection head G: 'none', 'linear' or 'mlp'."""
-    splat_dim: int = 0
-    """Dimension of the per-splat vectors u_i (0: feature_dim). Smaller needs a head to feature_dim."""
+    head: str = "linear"
+    """Projection head G: 'none', 'linear' or 'mlp'. 'linear' with ``splat_dim`` 32: as good as free
+    256-d vectors (and as 'mlp') on the synthetic scene, and the loss then runs on an isometric
+    33-d copy of the features (see :meth:`~h2g_points.train.field.GroupingField.loss_features`)."""
+    splat_dim: int = 32
+    """Dimension of the per-splat vectors u_i (0: feature_dim). Smaller needs a head to feature_dim.
+    16: 0.01 lower 3D Completeness, 64: 0.01 higher at 1.5x the time per iteration."""
     pool_per_view: int = 65536
     """Supervised rays kept per view (their top-K rendered once); 0 keeps all."""
-    init_std: float = 0.1
+    init_std: float = 0.01
+    """Standard deviation of the initial per-splat vectors. Random directions of norm ~1 (0.1 in 256-d)
+    dominate every ray's feature for thousands of steps (3D Completeness 0.17 after 300 iterations
+    against 0.46 at 0.01); the leaf loss breaks the symmetry from a small start."""
     variant: str = "hyperbolic"
     """'hyperbolic' (the method) or 'euclidean' (unit-sphere features with a contrastive loss)."""
     euclidean_temperature: float = 0.1
@@ -84,6 +98,14 @@ class GroupingConfig:
             raise InputError(
                 f"config key 'grouping.variant': expected 'hyperbolic' or 'euclidean', got {self.variant!r}"
             )
+        for name in ("lr", "lr_final", "splat_lr_scale", "init_std"):
+            if not getattr(self, name) > 0:
+                raise InputError(f"config key 'grouping.{name}': expected > 0, got {getattr(self, name)}")
+        for name in ("feature_dim", "iterations", "rays_per_iter", "top_k"):
+            if getattr(self, name) < 1:
+                raise InputError(f"config key 'grouping.{name}': expected >= 1, got {getattr(self, name)}")
+        if self.splat_dim < 0:
+            raise InputError(f"config key 'grouping.splat_dim': expected >= 0, got {self.splat_dim}")
 
 
 @dataclass

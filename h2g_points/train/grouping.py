@@ -3,11 +3,21 @@
 Per iteration, ``rays_per_iter`` rays of one training image are drawn among its pixels that have a
 leaf label and rendered alpha >= ``min_alpha``. Since the paper detaches the rendering weights,
 every view's top-K contributors are rendered once (:func:`build_ray_pools`) and a ray's feature is
-a gather and weighted sum of per-splat vectors (:class:`GroupingField`). The per-splat table is
-updated with :class:`RowSparseAdam` (only the rows a batch touches), the head with AdamW; the
-learning rate warms up then decays log-linearly (:func:`lr_at`), gradients are clipped by their
-total norm. Checkpoints hold everything a resumed run needs to continue exactly as an uninterrupted
-one: parameters, optimiser moments, the random generator's state and the iteration.
+a gather and weighted sum of per-splat vectors (:class:`GroupingField`), then the head and the
+projection. The per-splat table is updated with :class:`RowSparseAdam` (only the rows a batch
+touches, at ``lr * splat_lr_scale``), the head with AdamW at ``lr``; the learning rate warms up
+then decays log-linearly (:func:`lr_at`), gradients are clipped by their total norm. Checkpoints
+hold everything a resumed run needs to continue exactly as an uninterrupted one: parameters,
+optimiser moments, the random generator's state and the iteration.
+
+Cost of a step (B rays, K contributors, d = splat_dim, D = feature_dim, M leaves in the view):
+the ray features are an ``embedding_bag`` over the table (``B K d``); with a linear head the loss
+sees an isometric ``(d+1)``-dimensional copy of the ``D``-dimensional features
+(:meth:`GroupingField.loss_features`), so the ray-prototype matrix is ``B x M`` over ``d+1`` instead
+of ``D`` coordinates; the ray-level loss terms have a hand-written backward
+(``losses._RayTerms``); the row gradient is scattered by hand (:func:`_scatter_rows`). The compiled
+kernels of ``h2g_points.train._kernels`` (leaf-angle softmax, row scatter, row Adam) replace the
+torch code when the core is built.
 """
 
 from __future__ import annotations
