@@ -19,6 +19,8 @@ def _demo(args) -> int:
     from h2g_points.cli import config_from_args
     from h2g_points.pipeline_demo import run_demo
 
-    cfg = config_from_args(args) if (args.config or args.overrides) else None
+    if args.config is None:  # the variant's preset, with --set overrides on top
+        args.config = "quick" if args.quick else "demo"
+    cfg = config_from_args(args)
     run_demo(args.out, quick=args.quick, cfg=cfg)
     return 0
