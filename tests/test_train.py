@@ -79,9 +79,6 @@ def test_grouping_loss_goes_down(trained):
     assert hist[-1]["loss"] < hist[0]["loss"]
 
 
-@pytest.mark.xfail(
-    reason="stage-2 defaults are being tuned; remove when they learn in 160 iterations", strict=False
-)
 def test_features_separate_ground_truth_objects(trained):
     """Splats of different GT objects end up further apart in tangent space than splats of one."""
     from scipy.spatial import cKDTree
@@ -100,7 +97,8 @@ def test_features_separate_ground_truth_objects(trained):
     dist = np.linalg.norm(zz[a] - zz[b], axis=1)
     same = labels[a] == labels[b]
     assert same.sum() > 100 and (~same).sum() > 100
-    assert dist[~same].mean() > 1.1 * dist[same].mean()
+    ratio = dist[~same].mean() / dist[same].mean()
+    assert ratio > 1.1, f"between/within object distance ratio {ratio:.3f}"
 
 
 def test_resume_equals_uninterrupted(tiny_scene, tmp_path):
