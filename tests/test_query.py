@@ -101,6 +101,31 @@ def test_vote_labels_by_summed_weight():
     assert maps[:, 0, 0].tolist() == [1, 3] and maps[:, 1, 0].tolist() == [0, 0]  # id + 1, low alpha 0
 
 
+def _vote_reference(ids, weights, labels):
+    """Brute force: every contributor's label scored by the summed weight of its label, per level."""
+    out = np.full((ids.shape[0], labels.shape[1]), -1, np.int32)
+    for p in range(ids.shape[0]):
+        allowed = ids[p] >= 0
+        for lvl in range(labels.shape[1]):
+            lab = np.where(allowed, labels[np.maximum(ids[p], 0), lvl], -1)
+            scores = [weights[p][lab == v].sum() if v >= 0 else -1.0 for v in lab]
+            if max(scores) < 0:
+                break
+            out[p, lvl] = lab[int(np.argmax(scores))]
+            allowed &= lab == out[p, lvl]
+    return out
+
+
+def test_vote_labels_matches_brute_force():
+    rng = np.random.default_rng(5)
+    coarse = rng.integers(-1, 3, size=40)
+    labels = np.stack([coarse, np.where(coarse >= 0, coarse * 10 + rng.integers(0, 3, size=40), -1)], 1)
+    ids = rng.integers(-1, 40, size=(500, 6))
+    weights = rng.integers(0, 6, size=(500, 6)).astype(float)  # integers sum exactly: real ties
+    got = vote_labels(ids, weights, labels.astype(np.int32), chunk=64)
+    np.testing.assert_array_equal(got, _vote_reference(ids, weights, labels))
+
+
 def test_pixel_query_matches_render_and_field(exported):
     root, _, ex = exported
     view = camera()

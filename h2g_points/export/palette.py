@@ -15,6 +15,9 @@ def group_colors(ids: np.ndarray) -> np.ndarray:
     apart on the colour wheel; saturation and value alternate to separate ids whose hues come close.
     """
     ids = np.asarray(ids, np.int64)
+    if ids.size > 4096:  # label maps: colour the distinct ids once
+        uniq, inv = np.unique(ids, return_inverse=True)
+        return group_colors(uniq)[inv.reshape(ids.shape)]
     h = (ids * _GOLDEN + 0.11) % 1.0
     s = np.where(ids % 2 == 0, 0.85, 0.6)
     v = np.where((ids // 2) % 2 == 0, 0.95, 0.75)

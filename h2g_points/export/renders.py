@@ -50,11 +50,20 @@ def vote_labels(ids: np.ndarray, weights: np.ndarray, labels: np.ndarray, chunk:
             lab = np.where(eligible, labels[safe, lvl], -1)  # [P, K]
             ok = lab >= 0
             wk = np.where(ok, w, 0.0)
-            same = (lab[:, :, None] == lab[:, None, :]).astype(np.float64)
-            score = np.einsum("pij,pj->pi", same, wk)
-            score = np.where(ok, score, -1.0)
-            best = score.argmax(axis=1)  # ties: the earlier (heavier) contributor
-            pick = np.where(ok.any(axis=1), lab[rows, best], -1)
+            # The label of the first labelled contributor wins outright when it holds at least half of
+            # the labelled weight (ties go to the earlier contributor); only the other pixels need
+            # score[p, j] = summed weight of the contributors sharing contributor j's label.
+            first = lab[rows, ok.argmax(axis=1)]
+            pick = np.where(ok.any(axis=1), first, -1)
+            share = np.where(lab == first[:, None], wk, 0.0).sum(axis=1)
+            hard = np.flatnonzero(2.0 * share < wk.sum(axis=1))
+            if hard.size:
+                lh, wh = lab[hard], wk[hard]
+                score = np.empty(wh.shape, np.float64)
+                for j in range(k):
+                    np.sum(np.where(lh == lh[:, j : j + 1], wh, 0.0), axis=1, out=score[:, j])
+                score = np.where(lh >= 0, score, -1.0)
+                pick[hard] = lh[np.arange(hard.size), score.argmax(axis=1)]
             out[lo : lo + chunk, lvl] = pick
             eligible &= lab == pick[:, None]
     return out.reshape(*lead, n_levels)
