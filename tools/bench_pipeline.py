@@ -1,0 +1,136 @@
+"""End-to-end wall time of the project's main jobs: ``h2g-points run`` on the tumbler scene at the
+default settings (issue 6's goal: under 15 minutes on 2 cores) and ``h2g-points demo`` / ``demo
+--quick`` (issue 8's goals: under 10 minutes and about 2 minutes).
+
+    python tools/bench_pipeline.py                              # all three, writes the "pipeline" section
+    python tools/bench_pipeline.py --jobs quick --no-write
+    python tools/bench_pipeline.py --jobs tumbler --set num_threads=1
+
+Each job runs in its own process from an empty folder under ``--root`` (default
+/tmp/h2g_bench_pipeline); the per-stage seconds are read from what the job writes
+(``work/meta.json``; the demo's report table), the peak resident memory of the job's process from
+``os.wait4``, and the load average before and after is recorded because
+the machine may be shared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from benchmarks_md import machine_line, update_section  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+TUMBLER = REPO.parent / "shared" / "data" / "tumbler"
+GOALS = {"tumbler": 15 * 60, "demo": 10 * 60, "quick": 2 * 60}
+
+
+def _cli() -> list[str]:
+    return [sys.executable, "-m", "h2g_points"]
+
+
+def _demo_timings(report: Path) -> dict:
+    """Rows ``| stage | seconds |`` of the report's timing table."""
+    out = {}
+    for m in re.finditer(r"^\| (\w+) \| ([0-9.]+) \|$", report.read_text(), re.M):
+        out[m.group(1)] = float(m.group(2))
+    return out
+
+
+def run_job(name: str, root: Path, overrides: list[str]) -> dict:
+    out = root / name
+    if out.exists():
+        shutil.rmtree(out)
+    sets = [a for o in overrides for a in ("--set", o)]
+    if name == "tumbler":
+        cmd = [*_cli(), "run", str(TUMBLER), "--out", str(out), *sets]
+    elif name == "demo":
+        cmd = [*_cli(), "demo", "--out", str(out), *sets]
+    else:
+        cmd = [*_cli(), "demo", "--quick", "--out", str(out), *sets]
+    env = dict(os.environ, H2G_PROGRESS="0")
+    load0 = os.getloadavg()
+    t0 = time.perf_counter()
+    log = root / f"{name}.log"
+    with open(log, "w") as fh:
+        proc = subprocess.Popen(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT)
+        _, status, usage = os.wait4(proc.pid, 0)  # this child's own peak memory
+    wall = time.perf_counter() - t0
+    code = os.waitstatus_to_exitcode(status)
+    if code != 0:
+        raise SystemExit(f"{name}: exit {code}\n{log.read_text()[-3000:]}")
+    row = {
+        "job": name,
+        "command": " ".join(["h2g-points", *cmd[3:]]).replace(str(out), f"<root>/{name}"),
+        "wall_s": round(wall, 1),
+        "goal_s": GOALS[name],
+        "peak_rss_mb": round(usage.ru_maxrss / 1024, 1),
+        "load_before": [round(v, 2) for v in load0],
+        "load_after": [round(v, 2) for v in os.getloadavg()],
+    }
+    if name == "tumbler":
+        meta = json.loads((out / "work" / "meta.json").read_text())
+        row["stages_s"] = {k.removesuffix("_s"): round(v, 1) for k, v in meta["timings"].items()}
+        row["splats"] = json.loads((out / "export" / "hierarchy.json").read_text())["num_splats"]
+    else:
+        row["stages_s"] = _demo_timings(out / "report.md")
+        m = json.loads((out / "metrics.json").read_text())
+        row["completeness_view_wise"] = round(m["completeness"]["view_wise_mean"], 3)
+    return row
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--jobs", nargs="+", default=["tumbler", "demo", "quick"], choices=list(GOALS))
+    ap.add_argument("--root", type=Path, default=Path("/tmp/h2g_bench_pipeline"))
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    ap.add_argument("--no-write", action="store_true")
+    args = ap.parse_args()
+    args.root.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for job in args.jobs:
+        print(f"[{job}] running", file=sys.stderr, flush=True)
+        rows.append(run_job(job, args.root, args.set))
+        print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    print(json.dumps({"rows": rows}, indent=1))
+    if not args.no_write:
+        cmd = "python tools/bench_pipeline.py " + " ".join(sys.argv[1:])
+        md = [
+            "## End to end: `run` on the tumbler scene, `demo`, `demo --quick`",
+            "",
+            f"`{cmd.strip()}` on {machine_line()}, {time.strftime('%Y-%m-%d %H:%M')}.",
+            "Each job from an empty folder in its own process; wall seconds, the goal, per-stage seconds as "
+            "the job records them, peak resident memory, 1-minute load average before and after "
+            "(the machine is shared: a load above 2 means other work ran at the same time).",
+            "",
+            "| job | wall s | goal s | stages (s) | peak RSS MB (main process) | load before / after |",
+            "|---|---|---|---|---|---|",
+        ]
+        for r in rows:
+            stages = ", ".join(f"{k} {v}" for k, v in r["stages_s"].items())
+            md.append(
+                f"| {r['job']} | {r['wall_s']} | {r['goal_s']} | {stages} | {r['peak_rss_mb']} | "
+                f"{r['load_before'][0]} / {r['load_after'][0]} |"
+            )
+        md.append("")
+        for r in rows:
+            extra = (
+                f"{r['splats']} splats"
+                if "splats" in r
+                else f"3D Completeness (view-wise mean) {r['completeness_view_wise']}"
+            )
+            md.append(f"- {r['job']}: `{r['command']}`; {extra}.")
+        update_section("pipeline", "\n".join(md))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
