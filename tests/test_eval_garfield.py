@@ -10,9 +10,6 @@ from _eval_plane import label_maps, make_cameras
 
 from h2g_points.errors import InputError
 from h2g_points.eval.garfield import (
-    _counts_to_string,
-    _mask_to_counts,
-    _string_to_counts,
     cam_from_world_opencv,
     camera_to_world_gl,
     decode_segmentation,
@@ -27,6 +24,9 @@ from h2g_points.eval.garfield import (
     write_camera_path,
     write_query_set,
 )
+from h2g_points.utils.rle import counts_to_string as _counts_to_string
+from h2g_points.utils.rle import mask_to_counts as _mask_to_counts
+from h2g_points.utils.rle import string_to_counts as _string_to_counts
 
 
 @pytest.mark.parametrize(

@@ -60,4 +60,6 @@ def machine_line() -> str:
                 break
     except OSError:
         pass
-    return f"{cpu}, {os.cpu_count()} cores, torch {tv} ({threads} threads), Python {platform.python_version()}"
+    return (
+        f"{cpu}, {os.cpu_count()} cores, torch {tv} ({threads} threads), Python {platform.python_version()}"
+    )

@@ -27,6 +27,7 @@ import numpy as np
 
 from h2g_points.errors import InputError
 from h2g_points.supervision.leaves import ProposalSet
+from h2g_points.utils.rle import rle_decode, rle_encode  # noqa: F401 (rle_encode: part of the folder format API)
 
 # ----------------------------------------------------------------------------------------------
 # builtin: over-segmentation + hierarchical merging
@@ -215,73 +216,6 @@ def builtin_proposals(image: np.ndarray, cfg) -> ProposalSet:
 
 # ----------------------------------------------------------------------------------------------
 # folder / oracle: precomputed masks
-
-
-def rle_decode(rle: dict) -> np.ndarray:
-    """COCO run-length encoding (``{'size': [h, w], 'counts': str | list}``) -> bool [h, w]."""
-    h, w = (int(v) for v in rle["size"])
-    counts = rle["counts"]
-    if isinstance(counts, (str, bytes)):
-        counts = _rle_string_to_counts(counts.decode() if isinstance(counts, bytes) else counts)
-    flat = np.zeros(h * w, dtype=bool)
-    pos, val = 0, False
-    for c in counts:
-        c = int(c)
-        if c < 0 or pos + c > h * w:
-            raise ValueError(f"RLE counts do not fit a {h}x{w} mask")
-        if val:
-            flat[pos : pos + c] = True
-        pos += c
-        val = not val
-    if pos != h * w:
-        raise ValueError(f"RLE counts cover {pos} pixels, a {h}x{w} mask has {h * w}")
-    return flat.reshape(w, h).T  # column-major, as COCO's
-
-
-def rle_encode(mask: np.ndarray) -> dict:
-    """bool [h, w] -> COCO compressed RLE ``{'size': [h, w], 'counts': str}`` (SAM's output format)."""
-    mask = np.asarray(mask, dtype=bool)
-    flat = mask.T.ravel()
-    change = np.flatnonzero(np.diff(flat.astype(np.int8))) + 1
-    bounds = np.concatenate([[0], change, [flat.size]])
-    counts = np.diff(bounds).tolist()
-    if flat.size and flat[0]:
-        counts = [0] + counts
-    return {"size": [int(mask.shape[0]), int(mask.shape[1])], "counts": _counts_to_rle_string(counts)}
-
-
-def _rle_string_to_counts(s: str) -> list[int]:
-    counts: list[int] = []
-    p = 0
-    while p < len(s):
-        x, k, more = 0, 0, True
-        while more:
-            c = ord(s[p]) - 48
-            x |= (c & 0x1F) << (5 * k)
-            more = bool(c & 0x20)
-            p += 1
-            k += 1
-            if not more and (c & 0x10):
-                x |= -1 << (5 * k)
-        if len(counts) > 2:
-            x += counts[-2]
-        counts.append(x)
-    return counts
-
-
-def _counts_to_rle_string(counts: list[int]) -> str:
-    out = []
-    for i, c in enumerate(counts):
-        x = int(c) - (int(counts[i - 2]) if i > 2 else 0)
-        more = True
-        while more:
-            ch = x & 0x1F
-            x >>= 5
-            more = (x != -1) if (ch & 0x10) else (x != 0)
-            if more:
-                ch |= 0x20
-            out.append(chr(ch + 48))
-    return "".join(out)
 
 
 FOLDER_SUFFIXES = (".json", ".npz")
