@@ -260,6 +260,26 @@ def tables(agg: dict, args) -> str:
     order = [v for v in ("2d", "euclidean", "full") if v in args.variants]
     ablations = [v for v in ("full", "no_angle", "no_root", "no_compact", "no_lca") if v in args.variants]
     lines = []
+    variants = [
+        v
+        for v in ("full", "euclidean", "2d", "no_angle", "no_root", "no_compact", "no_lca")
+        if v in args.variants
+    ]
+    cols = [(p, q) for p in args.presets for q in args.proposals]
+    for title, metric in (
+        ("3D Completeness, view-wise mean over levels", "view_wise_mean"),
+        ("group recall, native mIoU", "native_miou"),
+        ("3D point mIoU (exported groups vs GT groups, same level)", "P_mean"),
+    ):
+        lines += [
+            f"Overview: {title} (mean ± std over seeds):",
+            "",
+            "| variant | " + " | ".join(f"{p} {q}" for p, q in cols) + " |",
+            "|---|" + "---|" * len(cols),
+        ]
+        for v in variants:
+            lines.append(f"| {v} | " + " | ".join(_cell(agg, (p, q, v), metric) for p, q in cols) + " |")
+        lines.append("")
     for preset in args.presets:
         for prop in args.proposals:
             lines += [f"### {preset}, {prop} proposals ({len(args.seeds)} seeds: mean ± std)", ""]
