@@ -72,10 +72,9 @@ def config_from_args(args: argparse.Namespace):
             raise InputError(f"--max-side: expected a number of pixels >= 0, got {args.scene_max_side}")
         overrides.append(f"scene.max_side={args.scene_max_side}")
     cfg = load_config(getattr(args, "config", None), overrides)
-    if cfg.num_threads > 0:
-        import torch
+    from h2g_points.config import apply_num_threads
 
-        torch.set_num_threads(cfg.num_threads)
+    apply_num_threads(cfg)
     return cfg
 
 

@@ -28,7 +28,7 @@ DEMO_SCENES = {
 
 def run_demo(out_dir="h2g_demo", quick: bool = False, cfg=None) -> Path:
     """Run the demo into ``out_dir``; returns the path of ``report.md``."""
-    from h2g_points.config import load_config
+    from h2g_points.config import apply_num_threads, load_config
     from h2g_points.eval.pipeline import evaluate
     from h2g_points.scene.synth import make_synthetic_scene
     from h2g_points.train.pipeline import run_all
@@ -36,6 +36,7 @@ def run_demo(out_dir="h2g_demo", quick: bool = False, cfg=None) -> Path:
     variant = "quick" if quick else "demo"
     if cfg is None:
         cfg = load_config(variant)
+    apply_num_threads(cfg)
     spec = DEMO_SCENES[variant]
     out = OutDir(out_dir)
     out.root.mkdir(parents=True, exist_ok=True)

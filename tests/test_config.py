@@ -92,3 +92,19 @@ def test_bad_yaml_names_the_file(tmp_path):
         load_config(f)
     with pytest.raises(InputError, match="no such file"):
         load_config(tmp_path / "missing.yaml")
+
+
+def test_num_threads_applies_from_python_too():
+    """The library entry points (train, export_work, evaluate, ...) honour num_threads, not only the CLI."""
+    import torch
+
+    from h2g_points.config import apply_num_threads
+
+    before = torch.get_num_threads()
+    try:
+        apply_num_threads(load_config(overrides=["num_threads=1"]))
+        assert torch.get_num_threads() == 1
+        apply_num_threads(load_config())  # 0 keeps what is set
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)

@@ -132,10 +132,11 @@ def evaluate(
     render_fn: camera -> tangent map [H, W, D]; default :func:`default_renderer` of OUT's work folder.
     Returns the metrics dict that metrics.json holds.
     """
-    from h2g_points.config import Config, to_dict
+    from h2g_points.config import Config, apply_num_threads, to_dict
     from h2g_points.utils.io import atomic_write_json, atomic_write_text
 
     cfg = cfg if cfg is not None else Config()
+    apply_num_threads(cfg)
     ec = cfg.eval
     out_dir = OutDir(out)
     if not out_dir.root.is_dir():

@@ -143,11 +143,12 @@ def _colors_uint8(colors: np.ndarray) -> np.ndarray:
 
 def export_work(work: str | os.PathLike, out: str | os.PathLike, cfg=None) -> ExportResult:
     """Cluster the work folder's per-splat features and write ``OUT/export/`` (see module doc)."""
-    from h2g_points.config import Config, save_config, to_dict
+    from h2g_points.config import Config, apply_num_threads, save_config, to_dict
     from h2g_points.splats import Splats
     from h2g_points.utils.io import atomic_savez, atomic_write_json
 
     cfg = cfg or Config()
+    apply_num_threads(cfg)
     ecfg = cfg.export
     ecfg.validate()
     w, o = WorkDir(work), OutDir(out)

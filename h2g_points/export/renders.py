@@ -130,7 +130,7 @@ def select_views(scene, which: str) -> list:
 
 def render_levels(out: str | os.PathLike, cfg=None, views: str = "all") -> list[Path]:
     """Write every view's label maps and overlays under ``OUT/renders/`` (see module doc)."""
-    from h2g_points.config import Config
+    from h2g_points.config import Config, apply_num_threads
     from h2g_points.export.query import load_export
     from h2g_points.layout import OutDir, WorkDir
     from h2g_points.scene import load_scene
@@ -139,6 +139,7 @@ def render_levels(out: str | os.PathLike, cfg=None, views: str = "all") -> list[
     from h2g_points.utils.progress import progress
 
     cfg = cfg or Config()
+    apply_num_threads(cfg)
     o = OutDir(out)
     scene_dir, work = o.read_binding()
     exported = load_export(o.root)

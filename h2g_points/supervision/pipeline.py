@@ -436,10 +436,12 @@ def supervise_scene(scene_dir: str | os.PathLike, work_dir: str | os.PathLike, c
     are computed in ``supervision.workers`` processes with a progress bar, and a failure names its
     image. Previews go to ``WORK/supervision/preview/<stem>.png``.
     """
+    from h2g_points.config import apply_num_threads
     from h2g_points.layout import WorkDir
     from h2g_points.scene import load_scene
     from h2g_points.utils.progress import progress
 
+    apply_num_threads(cfg)
     scfg = getattr(cfg, "supervision", cfg)
     scene_cfg = getattr(cfg, "scene", None)
     scene_dir = Path(scene_dir)

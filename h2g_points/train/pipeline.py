@@ -60,7 +60,7 @@ def train(scene_dir, work_dir, cfg, stage: str = "all", resume: bool = False) ->
     """Run the colour stage, the grouping stage, or both; returns the stage reports."""
     import torch
 
-    from h2g_points.config import save_config
+    from h2g_points.config import apply_num_threads, save_config
     from h2g_points.scene import init_splats, load_scene
     from h2g_points.splats import Splats
     from h2g_points.train.colour import train_colour
@@ -68,6 +68,7 @@ def train(scene_dir, work_dir, cfg, stage: str = "all", resume: bool = False) ->
 
     if stage not in ("all", "colour", "grouping"):
         raise InputError(f"--stage: expected all, colour or grouping, got {stage!r}")
+    apply_num_threads(cfg)
     torch.manual_seed(cfg.seed)
     scene = load_scene(scene_dir, cfg.scene)
     work = WorkDir(work_dir)
