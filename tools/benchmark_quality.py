@@ -77,6 +77,45 @@ def summarise(m: dict) -> dict:
     return out
 
 
+def root_consistency(scene_dir: Path, supervision_dir: Path) -> dict:
+    """How well the 2D supervision's root groups agree with the ground truth, per GT level.
+
+    Every leaf takes the majority GT node under it; over all pairs of labelled leaves of a view,
+    ``root_precision`` is the fraction of same-root pairs that lie in one GT node (what the root term
+    pulls together and should), ``root_recall`` the fraction of same-GT-node pairs that share a root.
+    Means over views.
+    """
+    from h2g_points.eval.synthetic import read_label_map
+
+    out: dict = {}
+    for k, level in enumerate(LEVELS[:2]):
+        prec, rec = [], []
+        for f in sorted(Path(supervision_dir).glob("*.npz")):
+            d = np.load(f)
+            leaves, roots = d["leaf_labels"], d["roots"]
+            gt = read_label_map(scene_dir / "gt", f.stem, k, leaves.shape)
+            n = roots.size
+            flat = leaves.ravel()
+            sel = flat >= 0
+            pairs, counts = np.unique(np.stack([flat[sel], gt.ravel()[sel]]), axis=1, return_counts=True)
+            major = np.zeros(n, np.int64)  # 0: no GT node
+            best = np.zeros(n, np.int64)
+            for (leaf, node), c in zip(pairs.T, counts):
+                if c > best[leaf]:
+                    best[leaf], major[leaf] = c, node
+            i, j = np.triu_indices(n, 1)
+            keep = (major[i] > 0) & (major[j] > 0)
+            i, j = i[keep], j[keep]
+            same_root, same_gt = roots[i] == roots[j], major[i] == major[j]
+            if same_root.any():
+                prec.append((same_root & same_gt).sum() / same_root.sum())
+            if same_gt.any():
+                rec.append((same_root & same_gt).sum() / same_gt.sum())
+        out[f"root_precision_{level}"] = float(np.mean(prec)) if prec else float("nan")
+        out[f"root_recall_{level}"] = float(np.mean(rec)) if rec else float("nan")
+    return out
+
+
 def reference_2d(scene_dir: Path, method_metrics: dict, cfg) -> dict:
     """The 2D-only reference on the same queries and views as ``method_metrics`` (a method run)."""
     from h2g_points.eval.completeness import iou_curve  # noqa: F401  (protocol module)
@@ -184,6 +223,15 @@ def run_one(args, preset: str, seed: int) -> list[dict]:
         cfg_p = load_config(args.config, [*common, f"supervision.proposals={prop}"])
         sup = WorkDir(base / prop / "supervision_work")
         supervise_scene(scene, sup.root, cfg_p)
+        rows.append(
+            {
+                "preset": preset,
+                "seed": seed,
+                "proposals": prop,
+                "variant": "supervision",
+                **root_consistency(scene, sup.supervision_dir),
+            }
+        )
         full_metrics = None
         for variant in args.variants:
             if variant == "2d":
@@ -280,6 +328,21 @@ def tables(agg: dict, args) -> str:
         for v in variants:
             lines.append(f"| {v} | " + " | ".join(_cell(agg, (p, q, v), metric) for p, q in cols) + " |")
         lines.append("")
+    lines += [
+        "2D supervision against the ground truth: of the leaf pairs one root group holds, the fraction "
+        "inside one GT node (root precision), and of the leaf pairs inside one GT node, the fraction "
+        "sharing a root (root recall); the root term pulls the first kind together:",
+        "",
+        "| preset | proposals | root precision (group) | root recall (group) | root precision (object) | root recall (object) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for p, q in cols:
+        k = (p, q, "supervision")
+        cells = [
+            _cell(agg, k, f"root_{m}_{lev}") for lev in ("group", "object") for m in ("precision", "recall")
+        ]
+        lines.append(f"| {p} | {q} | " + " | ".join(cells) + " |")
+    lines.append("")
     for preset in args.presets:
         for prop in args.proposals:
             lines += [f"### {preset}, {prop} proposals ({len(args.seeds)} seeds: mean ± std)", ""]
