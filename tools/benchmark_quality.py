@@ -72,6 +72,8 @@ def summarise(m: dict) -> dict:
         out[f"P_{name}"] = v["miou_same_level"]
     if "miou_same_level" in pts:
         out["P_mean"] = pts["miou_same_level"]
+    if pts.get("miou_any") is not None:
+        out["P_any_mean"] = pts["miou_any"]
     for k, v in (pts.get("exported_groups") or {}).items():
         out[f"groups_{k}"] = v
     return out
@@ -318,6 +320,7 @@ def tables(agg: dict, args) -> str:
         ("3D Completeness, view-wise mean over levels", "view_wise_mean"),
         ("group recall, native mIoU", "native_miou"),
         ("3D point mIoU (exported groups vs GT groups, same level)", "P_mean"),
+        ("3D point mIoU, best exported group of any level (what the group tree holds)", "P_any_mean"),
     ):
         lines += [
             f"Overview: {title} (mean ± std over seeds):",
@@ -345,7 +348,8 @@ def tables(agg: dict, args) -> str:
     lines.append("")
     for preset in args.presets:
         for prop in args.proposals:
-            lines += [f"### {preset}, {prop} proposals ({len(args.seeds)} seeds: mean ± std)", ""]
+            n = agg.get((preset, prop, "full"), {}).get("view_wise_mean", (0, 0, 0))[2]
+            lines += [f"### {preset}, {prop} proposals ({n} seeds: mean ± std)", ""]
             lines += [
                 "3D Completeness, view-wise (V) and level-wise (L) (paper Table 1):",
                 "",
@@ -423,6 +427,11 @@ def main() -> int:
     ap.add_argument("--set", action="append", default=[], help="extra config override (repeatable)")
     ap.add_argument("--root", type=Path, default=Path("/tmp/h2g_quality"))
     ap.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md")
+    ap.add_argument(
+        "--only-finished",
+        action="store_true",
+        help="tables from the finished (preset, seed) runs under --root only; start nothing new",
+    )
     args = ap.parse_args()
     bad = [v for v in args.variants if v not in VARIANTS and v != "2d"]
     if bad:
@@ -432,6 +441,14 @@ def main() -> int:
     rows = []
     for preset in args.presets:
         for seed in args.seeds:
+            if args.only_finished and not all(
+                (args.root / f"{preset}_s{seed}" / prop / v / "metrics.json").exists()
+                for prop in args.proposals
+                for v in args.variants
+                if v != "2d"
+            ):
+                log(f"[{preset} s{seed}] not finished: left out (--only-finished)")
+                continue
             rows += run_one(args, preset, seed)
     agg = aggregate(rows)
     doc = {
@@ -451,6 +468,11 @@ def main() -> int:
             f"Scenes: {args.views} views at {args.size[0]}x{args.size[1]} per preset and seed; config `{args.config}` "
             f"{' '.join(args.set)}. Levels: group (coarsest), object, part. '2d' is the best single proposal "
             "mask per query view (an oracle choice: view-wise only) and all proposals as recall candidates.",
+            "",
+            "Seeds in the tables: "
+            + "; ".join(f"{p} {sorted({r['seed'] for r in rows if r['preset'] == p})}" for p in args.presets)
+            + f". Time of this invocation: {doc['seconds']:.0f} s (cached runs are reused; every run's own "
+            "time is in its bench.json).",
             "",
             tables(agg, args),
         ]
