@@ -1,4 +1,4 @@
-# `h2g-points demo --quick`: about two minutes on 2 cores (what CI runs).
+# `h2g-points demo --quick`: one to two minutes on 2 cores (67 s measured; what CI runs).
 base: demo
 colour:
   iterations: 400

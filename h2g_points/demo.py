@@ -10,7 +10,7 @@ def register(sub) -> None:
         "demo", help="synthetic scene -> supervision -> training -> export -> renders -> eval -> report"
     )
     p.add_argument("--out", default="h2g_demo", metavar="DIR", help="output folder (default: ./h2g_demo)")
-    p.add_argument("--quick", action="store_true", help="a smaller run of about two minutes (what CI runs)")
+    p.add_argument("--quick", action="store_true", help="a smaller run of one to two minutes (what CI runs)")
     add_config_args(p)
     p.set_defaults(func=_demo)
 
