@@ -9,25 +9,34 @@ find_package(Python REQUIRED COMPONENTS Interpreter Development.Module)
 find_package(pybind11 CONFIG REQUIRED)
 find_package(OpenMP)
 
+# h2g_points.render._core: the rasteriser; h2g_points.train._grouping_core: the grouping stage's
+# kernels (optional at run time: torch fallbacks exist, but they are slower)
 pybind11_add_module(_core MODULE
   h2g_points/render/csrc/bindings.cpp
   h2g_points/render/csrc/project.cpp
   h2g_points/render/csrc/rasterize.cpp)
 target_include_directories(_core PRIVATE h2g_points/render/csrc)
-if(OpenMP_CXX_FOUND)
-  target_link_libraries(_core PRIVATE OpenMP::OpenMP_CXX)
-  target_compile_definitions(_core PRIVATE H2G_HAVE_OPENMP=1)
-endif()
+pybind11_add_module(_grouping_core MODULE h2g_points/train/csrc/grouping.cpp)
+
+option(H2G_NATIVE "Build the cores with -march=native" ON)
 if(CMAKE_CXX_COMPILER_ID MATCHES "GNU|Clang")
   # -mavx2/-mfma only when the build machine supports them; portable default otherwise
   include(CheckCXXCompilerFlag)
   check_cxx_compiler_flag("-march=native" H2G_HAS_MARCH_NATIVE)
-  option(H2G_NATIVE "Build the core with -march=native" ON)
-  if(H2G_NATIVE AND H2G_HAS_MARCH_NATIVE)
-    target_compile_options(_core PRIVATE -march=native)
-  endif()
-  # no errno and no FP traps (never used): lets the compiler vectorise sqrt, floor and selects
-  target_compile_options(_core PRIVATE -O3 -fno-math-errno -fno-trapping-math)
 endif()
+foreach(target _core _grouping_core)
+  if(OpenMP_CXX_FOUND)
+    target_link_libraries(${target} PRIVATE OpenMP::OpenMP_CXX)
+    target_compile_definitions(${target} PRIVATE H2G_HAVE_OPENMP=1)
+  endif()
+  if(CMAKE_CXX_COMPILER_ID MATCHES "GNU|Clang")
+    if(H2G_NATIVE AND H2G_HAS_MARCH_NATIVE)
+      target_compile_options(${target} PRIVATE -march=native)
+    endif()
+    # no errno and no FP traps (never used): lets the compiler vectorise sqrt, floor and selects
+    target_compile_options(${target} PRIVATE -O3 -fno-math-errno -fno-trapping-math)
+  endif()
+endforeach()
 
 install(TARGETS _core LIBRARY DESTINATION h2g_points/render)
+install(TARGETS _grouping_core LIBRARY DESTINATION h2g_points/train)
