@@ -62,7 +62,7 @@ def add_scene_args(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace):
-    from h2g_points.config import load_config
+    from h2g_points.config import apply_num_threads, load_config
 
     overrides = list(getattr(args, "overrides", None) or [])
     if getattr(args, "skip_missing", False):
@@ -72,8 +72,6 @@ def config_from_args(args: argparse.Namespace):
             raise InputError(f"--max-side: expected a number of pixels >= 0, got {args.scene_max_side}")
         overrides.append(f"scene.max_side={args.scene_max_side}")
     cfg = load_config(getattr(args, "config", None), overrides)
-    from h2g_points.config import apply_num_threads
-
     apply_num_threads(cfg)
     return cfg
 

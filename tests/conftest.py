@@ -19,3 +19,14 @@ def tumbler_dir() -> Path:
     if not (TUMBLER / "sparse" / "0").exists():
         pytest.skip(f"the tumbler scene is not at {TUMBLER}")
     return TUMBLER
+
+
+@pytest.fixture
+def one_thread():
+    """Tiny tensors: one torch thread avoids OpenMP contention on a busy machine (restored after)."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

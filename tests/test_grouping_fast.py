@@ -15,13 +15,7 @@ from h2g_points.train.config import LossConfig
 from h2g_points.train.field import GroupingField
 from h2g_points.train.grouping import GroupingTrainer, _scatter_rows
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def toy_forest() -> Lm.Forest:
