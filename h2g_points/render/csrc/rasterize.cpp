@@ -64,12 +64,14 @@ void sort_by_depth(std::vector<int32_t>& ids, const T* depth) {
 // ---------------------------------------------------------------------------------------- tiles
 template <typename T>
 struct Packed {  // one splat as the compositing loops read it
-    T x, y;      // mean2d
-    T a, b, c;   // conic
-    T op;        // opacity
-    T z;         // depth
-    T thr;       // sigma above which alpha < ALPHA_MIN for sure (skips exp)
-    T half_h;    // rows farther than this from y cannot reach sigma <= thr
+    T x, y;         // mean2d
+    T a, b, c;      // conic
+    T op;           // opacity
+    T z;            // depth
+    T ha2, b2, c2;  // 0.5 a, b, 0.5 c times log2(e): sigma log2(e) = (ha2 dx + b2 dy) dx + c2 dy^2
+    T lop;          // log2(opacity): op exp(-sigma) = 2^(lop - sigma log2(e))
+    T iop;          // 1 / opacity (the backward's exp(-sigma) = alpha / opacity)
+    int32_t py0, py1;  // image rows py0 .. py1 (inclusive; empty when py1 < py0) can reach alpha >= ALPHA_MIN
 };
 
 // Every splat's packed record, computed once per call and gathered per tile. Called inside the
@@ -83,17 +85,30 @@ void pack_all(const RasterIn<T>& in, std::vector<Packed<T>>& out) {
         s.a = in.conic[3 * g], s.b = in.conic[3 * g + 1], s.c = in.conic[3 * g + 2];
         s.op = in.opacity[g];
         s.z = in.depth[g];
-        // alpha = op exp(-sigma) < ALPHA_MIN  <=>  sigma > log(op / ALPHA_MIN); the 1e-4 margin keeps
-        // the shortcut conservative against rounding (borderline cases fall through to the exact test)
+        constexpr T log2e = T(1.4426950408889634074);
+        s.ha2 = T(0.5) * log2e * s.a, s.b2 = log2e * s.b, s.c2 = T(0.5) * log2e * s.c;
+        s.py0 = 0, s.py1 = -1;
         if (s.op > 0) {
-            s.thr = std::log(s.op / T(ALPHA_MIN)) + T(1e-4);
-            // on a row at offset dy the smallest sigma is 0.5 q dy^2 with q = c - b^2 / a (> 0)
+            const T ln_op = std::log(s.op);
+            s.lop = log2e * ln_op;
+            s.iop = T(1) / s.op;
+            // alpha = op exp(-sigma) < ALPHA_MIN  <=>  sigma > thr = log(op / ALPHA_MIN); the margins keep
+            // the row cull conservative against rounding (borderline rows go to the exact test)
+            const T thr = ln_op - T(std::log(ALPHA_MIN)) + T(1e-4);
+            const T lim = thr + T(1e-3) + T(1e-4) * std::abs(thr);
+            // on a row at offset dy the smallest sigma is 0.5 q dy^2 with q = c - b^2 / a (> 0): rows py
+            // with |y - (py + 0.5)| <= half_h
             const T q = s.c - s.b * s.b / s.a;
-            const T lim = s.thr + T(1e-3) + T(1e-4) * std::abs(s.thr);
-            s.half_h = lim < 0 ? T(-1) : (q > 0 ? std::sqrt(2 * lim / q) : std::numeric_limits<T>::infinity());
+            if (lim >= 0) {
+                const T half_h = q > 0 ? std::sqrt(2 * lim / q) : std::numeric_limits<T>::infinity();
+                const T lo = std::ceil(s.y - T(0.5) - half_h), hi = std::floor(s.y - T(0.5) + half_h);
+                constexpr T big = T(1 << 30);
+                s.py0 = int32_t(std::max(T(-1), std::min(big, lo)));
+                s.py1 = int32_t(std::max(T(-2), std::min(big, hi)));
+            }
         } else {
-            s.thr = -std::numeric_limits<T>::infinity();
-            s.half_h = T(-1);
+            s.lop = -std::numeric_limits<T>::infinity();
+            s.iop = T(0);
         }
     }
 }
@@ -105,56 +120,61 @@ struct TileLists {
     std::vector<int32_t> sid;
     int row_off[TILE + 1];
     std::vector<int32_t> row_idx;
-    std::vector<int8_t> r0, r1;
+    std::vector<int32_t> rmask;  // per splat of the tile: bit r set when it can reach the tile's row r
 
     // rows of the [N, C] arrays in `pf` (up to 2, may be null) are prefetched for the tile's splats: their
     // first touch is a random access that otherwise stalls on the last-level cache
     void gather(const RasterIn<T>& in, const std::vector<Packed<T>>& packed, int tile, int ty,
                 const T* pf0 = nullptr, const T* pf1 = nullptr) {
         const int64_t b = in.offsets[tile], m = in.offsets[tile + 1] - b;
+        const int64_t mp = (m + 15) / 16 * 16;
         sp.resize(size_t(m));
         sid.resize(size_t(m));
-        r0.resize(size_t(m));
-        r1.resize(size_t(m));
-        int diff[TILE + 1] = {0};
-        const T top = T(ty * TILE) + T(0.5);  // centre of the tile's first row
+        rmask.assign(size_t(mp), 0);
+        const int top = ty * TILE;
+        const size_t row = size_t(in.channels) * sizeof(T);
         for (int64_t j = 0; j < m; ++j) {
             if (j + 16 < m) __builtin_prefetch(&packed[in.ids[b + j + 16]]);
             const int32_t g = in.ids[b + j];
             const Packed<T>& s = packed[g];
             sp[j] = s;
             sid[j] = g;
-            const size_t row = size_t(in.channels) * sizeof(T);
             for (size_t off = 0; pf0 && off < row; off += 64)
                 __builtin_prefetch(reinterpret_cast<const char*>(pf0 + int64_t(g) * in.channels) + off);
             for (size_t off = 0; pf1 && off < row; off += 64)
                 __builtin_prefetch(reinterpret_cast<const char*>(pf1 + int64_t(g) * in.channels) + off, 1);
-            // rows iy with |s.y - (top + iy)| <= half_h (an empty range when e < a)
-            const T lo = std::ceil(s.y - s.half_h - top), hi = std::floor(s.y + s.half_h - top);
-            const int a = lo > T(0) ? (lo < T(TILE) ? int(lo) : TILE) : 0;
-            const int e = hi < T(TILE - 1) ? (hi >= T(0) ? int(hi) : -1) : TILE - 1;
-            r0[j] = int8_t(a);
-            r1[j] = int8_t(e);
-            if (e >= a) {
-                ++diff[a];
-                --diff[e + 1];
+            const int a = std::max(0, s.py0 - top), e = std::min(TILE - 1, s.py1 - top);
+            if (e >= a) rmask[j] = int32_t((2u << e) - (1u << a));
+        }
+#if defined(__AVX512F__)
+        // row by row: compress the indices of the splats whose mask has the row's bit, 16 at a time
+        row_idx.resize(size_t(m) * TILE + 16);  // an upper bound; + 16: the vector stores write past the end
+        int32_t* __restrict o = row_idx.data();
+        const __m512i iota = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+        for (int r = 0; r < TILE; ++r) {
+            row_off[r] = int(o - row_idx.data());
+            const __m512i bit = _mm512_set1_epi32(1 << r);
+            for (int64_t j0 = 0; j0 < mp; j0 += 16) {
+                const __mmask16 k = _mm512_test_epi32_mask(_mm512_loadu_si512(rmask.data() + j0), bit);
+                const __m512i jv = _mm512_add_epi32(iota, _mm512_set1_epi32(int32_t(j0)));
+                _mm512_storeu_si512(o, _mm512_maskz_compress_epi32(k, jv));
+                o += __builtin_popcount(k);
             }
         }
+        row_off[TILE] = int(o - row_idx.data());
+#else
+        int cnt[TILE] = {0};
+        for (int64_t j = 0; j < m; ++j)
+            for (uint32_t bits = uint32_t(rmask[j]); bits; bits &= bits - 1) ++cnt[__builtin_ctz(bits)];
         row_off[0] = 0;
-        int run = 0;
-        for (int r = 0; r < TILE; ++r) {
-            run += diff[r];
-            row_off[r + 1] = row_off[r] + run;
-        }
-        row_idx.resize(size_t(row_off[TILE]) + 1);  // + 1: the branch-free fill writes one past
-        for (int r = 0; r < TILE; ++r) {
-            int32_t* out = row_idx.data() + row_off[r];
-            int q = 0;
-            for (int64_t j = 0; j < m; ++j) {
-                out[q] = int32_t(j);
-                q += (r0[j] <= r) & (r <= r1[j]);
-            }
-        }
+        for (int r = 0; r < TILE; ++r) row_off[r + 1] = row_off[r] + cnt[r];
+        row_idx.resize(size_t(row_off[TILE]));
+        int cur[TILE];
+        for (int r = 0; r < TILE; ++r) cur[r] = row_off[r];
+        for (int64_t j = 0; j < m; ++j)  // ascending j: every row's list is in depth order
+            for (uint32_t bits = uint32_t(rmask[j]); bits; bits &= bits - 1)
+                row_idx[size_t(cur[__builtin_ctz(bits)]++)] = int32_t(j);
+#endif
     }
 };
 
@@ -207,22 +227,24 @@ inline void topk_insert_vec(typename Simd<T>::V& tw, typename Simd<T>::M& ti, T 
     ti = stay ? ti : (stay_prev ? M{} + id : ti_shift);
 }
 
-// out[l][c0 .. c0 + NB L) = sum_k w[k][lane0 + l] * values[id[k]][...] for 4 lanes at once: NB vectors per
-// lane in registers (independent FMA chains), each value row loaded once for the 4 lanes.
+// out[l][c0 .. c0 + NB L) = sum_k w[ev[k]][lane0 + l] * values[id[ev[k]]][...] for 4 lanes at once: NB
+// vectors per lane in registers (independent FMA chains), each value row loaded once for the 4 lanes.
 template <typename T, int NB>
-inline void axpy_block(int nev, const typename Simd<T>::V* __restrict ew, const int32_t* __restrict eid, int lane0,
-                       int nl, const T* __restrict values, int C, int c0, T* const out[4]) {
+inline void axpy_block(int nev, const int32_t* __restrict ev, const typename Simd<T>::V* __restrict ew,
+                       const int32_t* __restrict eid, int lane0, int nl, const T* __restrict values, int C, int c0,
+                       T* const out[4]) {
     using V = typename Simd<T>::V;
     constexpr int VL = Simd<T>::L;
     V acc[4][NB];
     for (int l = 0; l < 4; ++l)
         for (int u = 0; u < NB; ++u) acc[l][u] = V{};
     for (int k = 0; k < nev; ++k) {
-        const T* v = values + int64_t(eid[k]) * C + c0;
+        const int e = ev[k];
+        const T* v = values + int64_t(eid[e]) * C + c0;
         V vv[NB];
         for (int u = 0; u < NB; ++u) vv[u] = vload(v + u * VL);
         for (int l = 0; l < 4; ++l) {
-            const T w = ew[k][lane0 + l];
+            const T w = ew[e][lane0 + l];
             for (int u = 0; u < NB; ++u) acc[l][u] += w * vv[u];
         }
     }
@@ -230,22 +252,24 @@ inline void axpy_block(int nev, const typename Simd<T>::V* __restrict ew, const 
         for (int u = 0; u < NB; ++u) vstore(out[l] + c0 + u * VL, acc[l][u]);
 }
 
-// out[l][0..C) = sum_k w[k][lane0 + l] * values[id[k]][0..C) for the group's lanes lane0 .. lane0 + nl
+// out[l][0..C) = sum_k w[ev[k]][lane0 + l] * values[id[ev[k]]][0..C) for the lanes lane0 .. lane0 + nl
+// (ev: the events in which some of these lanes take part)
 template <typename T>
-inline void gather_axpy4(int nev, const typename Simd<T>::V* __restrict ew, const int32_t* __restrict eid,
-                         int lane0, int nl, const T* __restrict values, int C, T* const out[4]) {
+inline void gather_axpy4(int nev, const int32_t* __restrict ev, const typename Simd<T>::V* __restrict ew,
+                         const int32_t* __restrict eid, int lane0, int nl, const T* __restrict values, int C,
+                         T* const out[4]) {
     constexpr int VL = Simd<T>::L;
     int c0 = 0;
-    for (; c0 + 4 * VL <= C; c0 += 4 * VL) axpy_block<T, 4>(nev, ew, eid, lane0, nl, values, C, c0, out);
-    for (; c0 + 2 * VL <= C; c0 += 2 * VL) axpy_block<T, 2>(nev, ew, eid, lane0, nl, values, C, c0, out);
-    for (; c0 + VL <= C; c0 += VL) axpy_block<T, 1>(nev, ew, eid, lane0, nl, values, C, c0, out);
+    for (; c0 + 4 * VL <= C; c0 += 4 * VL) axpy_block<T, 4>(nev, ev, ew, eid, lane0, nl, values, C, c0, out);
+    for (; c0 + 2 * VL <= C; c0 += 2 * VL) axpy_block<T, 2>(nev, ev, ew, eid, lane0, nl, values, C, c0, out);
+    for (; c0 + VL <= C; c0 += VL) axpy_block<T, 1>(nev, ev, ew, eid, lane0, nl, values, C, c0, out);
     if (c0 < C) {  // remainder channels, scalar
         for (int l = 0; l < nl; ++l)
             for (int c = c0; c < C; ++c) out[l][c] = 0;
         for (int k = 0; k < nev; ++k) {
-            const T* v = values + int64_t(eid[k]) * C;
+            const T* v = values + int64_t(eid[ev[k]]) * C;
             for (int l = 0; l < nl; ++l) {
-                const T w = ew[k][lane0 + l];
+                const T w = ew[ev[k]][lane0 + l];
                 for (int c = c0; c < C; ++c) out[l][c] += w * v[c];
             }
         }
@@ -253,40 +277,42 @@ inline void gather_axpy4(int nev, const typename Simd<T>::V* __restrict ew, cons
 }
 
 // One front-to-back step of a SIMD group over splat s: the single definition of the cut-offs, shared by
-// the forward and by the backward's recomputation. Lanes that do not take part (done, sigma < 0, sigma
-// beyond the threshold, alpha < ALPHA_MIN, or the terminating splat) get alpha = 0, which leaves T
-// exactly unchanged and adds zero weight.
+// the forward and by the backward's recomputation. Lanes that do not take part (done, sigma < 0,
+// alpha < ALPHA_MIN, or the terminating splat) get alpha = 0, which leaves T exactly unchanged and adds
+// zero weight. op exp(-sigma) is evaluated as one 2^(log2(op) - sigma log2(e)) (the scale by log2(e) is
+// folded into the packed conic), which differs from the reference's product by rounding only.
 template <typename T>
 struct Step {
-    typename Simd<T>::V alpha;  // effective alpha (0 where the lane does not take this splat)
-    typename Simd<T>::V ex;     // exp(-sigma)
-    typename Simd<T>::V tb;     // transmittance in front of the splat
-    typename Simd<T>::M take;   // the lane composites this splat
-    typename Simd<T>::M term;   // the lane stops here (this splat excluded)
-    typename Simd<T>::M free;   // take and alpha not clamped (the clamp passes no gradient)
+    using V = typename Simd<T>::V;
+    using K = typename Mask<T>::K;
+    V alpha;  // effective alpha (0 where the lane does not take this splat)
+    V raw;    // op exp(-sigma), unclamped
+    V tb;     // transmittance in front of the splat
+    K take;   // the lane composites this splat
+    K term;   // the lane stops here (this splat excluded)
+    K free;   // take and alpha not clamped (the clamp passes no gradient)
 };
 
 template <typename T>
 inline Step<T> composite_step(const Packed<T>& s, T fy, const typename Simd<T>::V& fx, typename Simd<T>::V& tr,
-                              const typename Simd<T>::M& done) {
+                              typename Mask<T>::K done) {
     using V = typename Simd<T>::V;
+    using K = typename Mask<T>::K;
     Step<T> o;
     const T dy = s.y - fy;
+    const T by = s.b2 * dy, cy = s.c2 * dy * dy;
     const V dx = s.x - fx;
-    const V sigma = T(0.5) * (s.a * dx * dx + s.c * dy * dy) + s.b * dx * dy;
-    const V sg = sigma < T(8) ? sigma : V{} + T(8);
-    o.ex = vexp(-sg);
-    const V raw = s.op * o.ex;
-    const V clamped = raw < T(ALPHA_MAX) ? raw : V{} + T(ALPHA_MAX);
-    const auto ok = (sigma >= T(0)) & (sigma <= s.thr) & (clamped >= T(ALPHA_MIN)) & ~done;
-    const V alpha = ok ? clamped : V{};
-    const V next = tr * (T(1) - alpha);
-    o.term = next <= T(T_MIN);  // only lanes with alpha > 0 can reach it
-    o.take = ok & ~o.term;
-    o.alpha = o.term ? V{} : alpha;
-    o.free = o.take & (raw <= T(ALPHA_MAX));
+    const V s2 = (s.ha2 * dx + by) * dx + cy;  // sigma log2(e)
+    o.raw = vexp2(s.lop - s2);
+    const K ok = kandn(K(ge(s2, V{}) & ge(o.raw, V{} + T(ALPHA_MIN))), done);
+    const V alpha = zero_unless(ok, vmin(o.raw, V{} + T(ALPHA_MAX)));
+    const V next = tr - tr * alpha;
+    o.term = K(ok & le(next, V{} + T(T_MIN)));  // only lanes with alpha > 0 can reach it
+    o.take = kandn(ok, o.term);
+    o.alpha = zero_unless(o.take, alpha);
+    o.free = K(o.take & le(o.raw, V{} + T(ALPHA_MAX)));
     o.tb = tr;
-    tr = o.term ? tr : next;
+    tr = select(o.take, next, tr);
     return o;
 }
 
@@ -299,8 +325,9 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
     using S = Simd<T>;
     using V = typename S::V;
     using M = typename S::M;
-    using I = typename std::remove_reference<decltype(M{}[0])>::type;
+    using K = typename Mask<T>::K;
     constexpr int L = S::L;
+    constexpr int NBLK = L / 4;
     const int C = CC > 0 ? CC : in.channels;
     const bool deferred = CC > 0 ? CC >= 16 : C >= 16;
     const int W = in.width, H = in.height;
@@ -316,6 +343,8 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
         std::vector<V> dyn_acc(CC > 0 || deferred ? 0 : C);
         std::vector<V> ev_w;
         std::vector<int32_t> ev_id;
+        std::vector<int32_t> blk;  // [NBLK][blk_stride]: per 4-lane block, the events it takes part in
+        int blk_stride = 0;
         const int kk = std::max(top_k, 1);
         std::vector<T> tw(size_t(L) * kk);
         std::vector<int32_t> ti(size_t(L) * kk);
@@ -328,8 +357,10 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
             const Packed<T>* __restrict s = tl.sp.data();
             const int32_t* __restrict sid = tl.sid.data();
             if (deferred) {
-                ev_w.resize(tl.sp.size());
-                ev_id.resize(tl.sp.size());
+                ev_w.resize(tl.sp.size() + 1);  // + 1: the branch-free recording writes one past
+                ev_id.resize(tl.sp.size() + 1);
+                blk_stride = int(tl.sp.size()) + 1;
+                blk.resize(size_t(NBLK) * blk_stride);
             }
             for (int iy = 0; iy < TILE; ++iy) {
                 const int py = ty * TILE + iy;
@@ -339,34 +370,39 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
                 const int nrow = tl.row_off[iy + 1] - tl.row_off[iy];
                 for (int x0 = tx * TILE; x0 < std::min(W, (tx + 1) * TILE); x0 += L) {
                     const V fx = lanes + (T(x0) + T(0.5));
-                    M done = (lanes + T(x0)) >= T(W);  // lanes beyond the image never take part
+                    K done = ge(lanes + T(x0), V{} + T(W));  // lanes beyond the image never take part
                     V fixed_acc[CC > 0 && CC < 16 ? CC : 1];
                     V* __restrict acc = CC > 0 ? fixed_acc : dyn_acc.data();
                     if (!deferred)
                         for (int c = 0; c < C; ++c) acc[c] = V{};
-                    V tr = V{} + T(1), dacc = V{};
-                    M last = M{};
+                    V tr = V{} + T(1), dacc = V{}, last = V{};
                     int cnt[L] = {0};
                     V kth = V{};  // per lane: the K-th largest weight so far (0 until K are kept)
                     if (top_k && top_k <= L)
                         for (int l = 0; l < L; ++l) vtw[l] = V{}, vti[l] = M{} - 1;
                     int nev = 0;
+                    int bcnt[NBLK] = {0};
                     for (int k = 0; k < nrow; ++k) {  // branch-free over the row's list
                         const int j = rows[k];
                         const Step<T> st = composite_step(s[j], fy, fx, tr, done);
                         const V w = st.alpha * st.tb;
-                        last = st.take ? M{} + I(j + 1) : last;
+                        last = select(st.take, V{} + T(j + 1), last);
                         dacc += w * s[j].z;
-                        if (deferred) {
+                        if (deferred) {  // events where some lane takes the splat, and per 4-lane block
+                            const uint32_t bits = kbits(st.take);
                             ev_w[nev] = w;
                             ev_id[nev] = sid[j];
-                            ++nev;
+                            for (int q = 0; q < NBLK; ++q) {
+                                blk[q * blk_stride + bcnt[q]] = nev;
+                                bcnt[q] += ((bits >> (4 * q)) & 15u) != 0;
+                            }
+                            nev += bits != 0;
                         } else {
                             const T* __restrict v = values + int64_t(sid[j]) * C;
                             for (int c = 0; c < C; ++c) acc[c] += w * v[c];
                         }
                         if (top_k) {  // lanes whose weight beats their current K-th largest
-                            uint32_t bits = bitmask(w > kth);
+                            uint32_t bits = kbits(gt(w, kth));
                             while (bits) {
                                 const int l = __builtin_ctz(bits);
                                 bits &= bits - 1;
@@ -379,9 +415,9 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
                                 }
                             }
                         }
-                        if (any(st.term)) {
-                            done |= st.term;
-                            if (all(done)) break;
+                        if (kany(st.term)) {
+                            done = K(done | st.term);
+                            if (kall(done)) break;
                         }
                     }
                     const int nl = std::min(L, W - x0);
@@ -390,8 +426,8 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
                         for (int l0 = 0; l0 < nl; l0 += 4) {
                             T* outs[4];
                             for (int l = 0; l < 4; ++l) outs[l] = color + (pix0 + std::min(l0 + l, nl - 1)) * C;
-                            gather_axpy4<T>(nev, ev_w.data(), ev_id.data(), l0, std::min(4, nl - l0), values, C,
-                                                outs);
+                            gather_axpy4<T>(bcnt[l0 / 4], blk.data() + (l0 / 4) * blk_stride, ev_w.data(),
+                                            ev_id.data(), l0, std::min(4, nl - l0), values, C, outs);
                         }
                     } else {
                         for (int l = 0; l < nl; ++l) {
@@ -474,7 +510,7 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
               T* v_depth, int threads) {
     using S = Simd<T>;
     using V = typename S::V;
-    using M = typename S::M;
+    using K = typename Mask<T>::K;
     constexpr int L = S::L;
     const int C = CC > 0 ? CC : in.channels;
     const bool small_c = C <= 8;  // v_values as lane vectors per tile entry
@@ -511,7 +547,7 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
         std::vector<V> dcv(C);                // v_color of the group, channel-major
         std::vector<T> dcrow(size_t(L) * C);  // v_color of the group, pixel-major (zero-padded copy)
         std::vector<V> e_alpha, e_tb, e_ex, e_g;  // per event of the group
-        std::vector<M> e_free;
+        std::vector<K> e_free;
         std::vector<int32_t> e_j;
         const int stride = TGEO + (small_c ? C : 0);
 #pragma omp for schedule(dynamic, 1)
@@ -545,16 +581,18 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
                     const V fx = lanes + (T(x0) + T(0.5));
 
                     // (1) forward recomputation, identical to the forward kernel's decisions
+                    // (events where no lane takes the splat are dropped: they contribute nothing)
                     V tr = V{} + T(1);
-                    M done = (lanes + T(x0)) >= T(W);
+                    K done = ge(lanes + T(x0), V{} + T(W));
                     int nev = 0;
                     for (int k = 0; k < nrow && rows[k] < jmax; ++k) {
                         const int j = rows[k];
                         const Step<T> st = composite_step(s[j], fy, fx, tr, done);
-                        e_alpha[nev] = st.alpha, e_tb[nev] = st.tb, e_ex[nev] = st.ex, e_free[nev] = st.free;
+                        e_alpha[nev] = st.alpha, e_tb[nev] = st.tb, e_ex[nev] = st.raw * s[j].iop;
+                        e_free[nev] = st.free;
                         e_j[nev] = j;
-                        ++nev;
-                        if (any(st.term)) done |= st.term;
+                        nev += kany(st.take);
+                        if (kany(st.term)) done = K(done | st.term);
                     }
                     if (nev == 0) continue;
 
@@ -612,9 +650,9 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
                             for (int q = 0; q < stride; ++q) ta[q] = V{};
                             touched[j] = 1;
                         }
-                        const M fr = e_free[e];
-                        const V vo = fr ? v_alpha * e_ex[e] : V{};
-                        const V vs = fr ? -v_alpha * alpha : V{};  // d alpha / d sigma = -alpha
+                        const K fr = e_free[e];
+                        const V vo = zero_unless(fr, v_alpha * e_ex[e]);
+                        const V vs = zero_unless(fr, -v_alpha * alpha);  // d alpha / d sigma = -alpha
                         const T dy = s[j].y - fy;
                         const V dx = s[j].x - fx;
                         const V vsx = vs * dx;

@@ -196,5 +196,126 @@ inline double vsqrt(double x) { return std::sqrt(x); }
 inline float vfloor(float x) { return std::floor(x); }
 inline double vfloor(double x) { return std::floor(x); }
 
+// ------------------------------------------------------------------------------------- lane masks
+// K: a lane mask as the compositing step uses it. With AVX-512 it is a k-register (__mmask16 /
+// __mmask8), so comparisons, selects and masked arithmetic stay in mask registers; otherwise it is the
+// vector mask M of the GCC vector extensions (all bits set = true). The helpers below are the only
+// place that knows which.
+#if defined(__AVX512F__)
+template <typename T>
+struct Mask;
+template <>
+struct Mask<float> {
+    using K = __mmask16;
+};
+template <>
+struct Mask<double> {
+    using K = __mmask8;
+};
+inline __mmask16 ge(Simd<float>::V a, Simd<float>::V b) { return _mm512_cmp_ps_mask(a, b, _CMP_GE_OQ); }
+inline __mmask16 le(Simd<float>::V a, Simd<float>::V b) { return _mm512_cmp_ps_mask(a, b, _CMP_LE_OQ); }
+inline __mmask16 gt(Simd<float>::V a, Simd<float>::V b) { return _mm512_cmp_ps_mask(a, b, _CMP_GT_OQ); }
+inline __mmask8 ge(Simd<double>::V a, Simd<double>::V b) { return _mm512_cmp_pd_mask(a, b, _CMP_GE_OQ); }
+inline __mmask8 le(Simd<double>::V a, Simd<double>::V b) { return _mm512_cmp_pd_mask(a, b, _CMP_LE_OQ); }
+inline __mmask8 gt(Simd<double>::V a, Simd<double>::V b) { return _mm512_cmp_pd_mask(a, b, _CMP_GT_OQ); }
+inline Simd<float>::V select(__mmask16 k, Simd<float>::V a, Simd<float>::V b) { return _mm512_mask_blend_ps(k, b, a); }
+inline Simd<double>::V select(__mmask8 k, Simd<double>::V a, Simd<double>::V b) { return _mm512_mask_blend_pd(k, b, a); }
+inline Simd<float>::V zero_unless(__mmask16 k, Simd<float>::V a) { return _mm512_maskz_mov_ps(k, a); }
+inline Simd<double>::V zero_unless(__mmask8 k, Simd<double>::V a) { return _mm512_maskz_mov_pd(k, a); }
+template <typename K>
+inline K kandn(K a, K b) { return K(a & ~b); }  // a and not b
+template <typename K>
+inline bool kany(K a) { return a != 0; }
+inline bool kall(__mmask16 a) { return a == 0xffff; }
+inline bool kall(__mmask8 a) { return a == 0xff; }
+inline uint32_t kbits(__mmask16 a) { return a; }
+inline uint32_t kbits(__mmask8 a) { return a; }
+#else
+template <typename T>
+struct Mask {
+    using K = typename Simd<T>::M;
+};
+template <typename V>
+inline auto ge(V a, V b) { return a >= b; }
+template <typename V>
+inline auto le(V a, V b) { return a <= b; }
+template <typename V>
+inline auto gt(V a, V b) { return a > b; }
+inline Simd<float>::V select(Simd<float>::M k, Simd<float>::V a, Simd<float>::V b) { return k ? a : b; }
+inline Simd<double>::V select(Simd<double>::M k, Simd<double>::V a, Simd<double>::V b) { return k ? a : b; }
+inline Simd<float>::V zero_unless(Simd<float>::M k, Simd<float>::V a) { return k ? a : Simd<float>::V{}; }
+inline Simd<double>::V zero_unless(Simd<double>::M k, Simd<double>::V a) { return k ? a : Simd<double>::V{}; }
+template <typename K>
+inline K kandn(K a, K b) { return a & ~b; }
+template <typename K>
+inline bool kany(K a) { return any(a); }
+template <typename K>
+inline bool kall(K a) { return all(a); }
+template <typename K>
+inline uint32_t kbits(K a) { return bitmask(a); }
+#endif
+template <typename V>
+inline V vmin(V a, V b) { return a < b ? a : b; }
+
+// 2^x for x <= 0.5 (any finite x; results below 2^-100 come out as 0 or tiny): rounding to the
+// nearest integer n, then a polynomial in r = x - n in [-0.5, 0.5] fitted to 2^r in relative error
+// (degree 6 in float: 9e-8; degree 11 in double: 3e-16), then the scale by 2^n.
+inline Simd<float>::V vexp2(Simd<float>::V x) {
+    using V = Simd<float>::V;
+    x = x > -100.0f ? x : V{} - 100.0f;
+#if defined(__AVX512F__)
+    const V n = _mm512_roundscale_ps(x, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+#else
+    const float magic = 12582912.0f;  // 1.5 * 2^23
+    const V n = (x + magic) - magic;
+#endif
+    const V r = x - n;
+    V p = r * 1.5370704932138324e-4f + 1.3399848248809576e-3f;
+    p = p * r + 9.618373587727547e-3f;
+    p = p * r + 5.550329014658928e-2f;
+    p = p * r + 2.4022647738456726e-1f;
+    p = p * r + 6.931471824645996e-1f;
+    p = p * r + 1.0f;
+#if defined(__AVX512F__)
+    return _mm512_scalef_ps(p, n);
+#else
+    using M = Simd<float>::M;
+    M ni;
+    for (int l = 0; l < 16; ++l) ni[l] = int32_t(n[l]);
+    return p * (V)((ni + 127) << 23);
+#endif
+}
+
+inline Simd<double>::V vexp2(Simd<double>::V x) {
+    using V = Simd<double>::V;
+    x = x > -1000.0 ? x : V{} - 1000.0;
+#if defined(__AVX512F__)
+    const V n = _mm512_roundscale_pd(x, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+#else
+    const double magic = 6755399441055744.0;  // 1.5 * 2^52
+    const V n = (x + magic) - magic;
+#endif
+    const V r = x - n;
+    V p = r * 4.4362654011576087e-10 + 7.0736764880825554e-09;
+    p = p * r + 1.0178165522788208e-07;
+    p = p * r + 1.321543552439982e-06;
+    p = p * r + 1.5252733652020117e-05;
+    p = p * r + 1.5403530457686035e-04;
+    p = p * r + 1.3333558146501685e-03;
+    p = p * r + 9.61812910759239e-03;
+    p = p * r + 5.550410866482188e-02;
+    p = p * r + 2.4022650695910153e-01;
+    p = p * r + 6.931471805599455e-01;
+    p = p * r + 1.0;
+#if defined(__AVX512F__)
+    return _mm512_scalef_pd(p, n);
+#else
+    using M = Simd<double>::M;
+    M ni;
+    for (int l = 0; l < 8; ++l) ni[l] = int64_t(n[l]);
+    return p * (V)((ni + 1023) << 52);
+#endif
+}
+
 }  // namespace simd
 }  // namespace h2g
