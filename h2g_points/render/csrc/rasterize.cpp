@@ -304,13 +304,13 @@ inline Step<T> composite_step(const Packed<T>& s, T fy, const typename Simd<T>::
     const V dx = s.x - fx;
     const V s2 = (s.ha2 * dx + by) * dx + cy;  // sigma log2(e)
     o.raw = vexp2(s.lop - s2);
-    const K ok = kandn(K(ge(s2, V{}) & ge(o.raw, V{} + T(ALPHA_MIN))), done);
-    const V alpha = zero_unless(ok, vmin(o.raw, V{} + T(ALPHA_MAX)));
+    const K ok = ge_m(kandn(ge(s2, V{}), done), o.raw, V{} + T(ALPHA_MIN));
+    const V alpha = min_or_zero(ok, o.raw, V{} + T(ALPHA_MAX));
     const V next = tr - tr * alpha;
-    o.term = K(ok & le(next, V{} + T(T_MIN)));  // only lanes with alpha > 0 can reach it
+    o.term = le_m(ok, next, V{} + T(T_MIN));  // only lanes with alpha > 0 can reach it
     o.take = kandn(ok, o.term);
     o.alpha = zero_unless(o.take, alpha);
-    o.free = K(o.take & le(o.raw, V{} + T(ALPHA_MAX)));
+    o.free = le_m(o.take, o.raw, V{} + T(ALPHA_MAX));
     o.tb = tr;
     tr = select(o.take, next, tr);
     return o;
@@ -345,6 +345,7 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
         std::vector<int32_t> ev_id;
         std::vector<int32_t> blk;  // [NBLK][blk_stride]: per 4-lane block, the events it takes part in
         int blk_stride = 0;
+        std::vector<int32_t> ev_bits;  // per event: the lanes that take it (bit l)
         const int kk = std::max(top_k, 1);
         std::vector<T> tw(size_t(L) * kk);
         std::vector<int32_t> ti(size_t(L) * kk);
@@ -359,8 +360,9 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
             if (deferred) {
                 ev_w.resize(tl.sp.size() + 1);  // + 1: the branch-free recording writes one past
                 ev_id.resize(tl.sp.size() + 1);
-                blk_stride = int(tl.sp.size()) + 1;
+                blk_stride = int(tl.sp.size()) + 32;  // + 32: the vector stores write past the count
                 blk.resize(size_t(NBLK) * blk_stride);
+                ev_bits.resize(tl.sp.size() + 32);
             }
             for (int iy = 0; iy < TILE; ++iy) {
                 const int py = ty * TILE + iy;
@@ -392,10 +394,7 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
                             const uint32_t bits = kbits(st.take);
                             ev_w[nev] = w;
                             ev_id[nev] = sid[j];
-                            for (int q = 0; q < NBLK; ++q) {
-                                blk[q * blk_stride + bcnt[q]] = nev;
-                                bcnt[q] += ((bits >> (4 * q)) & 15u) != 0;
-                            }
+                            ev_bits[nev] = int32_t(bits);
                             nev += bits != 0;
                         } else {
                             const T* __restrict v = values + int64_t(sid[j]) * C;
@@ -416,13 +415,38 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
                             }
                         }
                         if (kany(st.term)) {
-                            done = K(done | st.term);
+                            done = kor(done, st.term);
                             if (kall(done)) break;
                         }
                     }
                     const int nl = std::min(L, W - x0);
                     const int64_t pix0 = int64_t(py) * W + x0;
-                    if (deferred) {
+                    if (deferred) {  // per 4-lane block, the events in which some of its lanes take part
+                        for (int q = 0; q < NBLK; ++q) {
+                            int32_t* o = blk.data() + q * blk_stride;
+                            const uint32_t sel = 15u << (4 * q);
+#if defined(__AVX512F__)
+                            const __m512i iota = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+                            int n = 0;
+                            for (int e0 = 0; e0 < nev; e0 += 16) {
+                                const __mmask16 k = _mm512_test_epi32_mask(
+                                    _mm512_loadu_si512(ev_bits.data() + e0), _mm512_set1_epi32(int32_t(sel)));
+                                const __mmask16 in_range = nev - e0 >= 16 ? __mmask16(0xffff) : __mmask16((1u << (nev - e0)) - 1);
+                                const __mmask16 kk2 = _mm512_kand(k, in_range);
+                                _mm512_storeu_si512(o + n, _mm512_maskz_compress_epi32(
+                                                               kk2, _mm512_add_epi32(iota, _mm512_set1_epi32(e0))));
+                                n += __builtin_popcount(kk2);
+                            }
+                            bcnt[q] = n;
+#else
+                            int n = 0;
+                            for (int e = 0; e < nev; ++e) {
+                                o[n] = e;
+                                n += (uint32_t(ev_bits[e]) & sel) != 0;
+                            }
+                            bcnt[q] = n;
+#endif
+                        }
                         for (int l0 = 0; l0 < nl; l0 += 4) {
                             T* outs[4];
                             for (int l = 0; l < 4; ++l) outs[l] = color + (pix0 + std::min(l0 + l, nl - 1)) * C;
@@ -457,11 +481,12 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
     }
 }
 
-// v_values rows += sum_l w[e][l] * drow[l][c0 .. c0 + NB L) for every event e, four events at a time
-// (NB vectors per event in registers: independent FMA chains, each row of drow loaded once per block).
+// rows ej[e] of the tile's v_values buffer += sum_l w[e][l] * drow[l][c0 .. c0 + NB L) for every event e,
+// four events at a time (NB vectors per event in registers: independent FMA chains, each row of drow
+// loaded once per block).
 template <typename T, int NB>
 inline void add_wdc(int nev, const typename Simd<T>::V* __restrict ew, const int32_t* __restrict ej,
-                    const int32_t* __restrict sid, const T* __restrict drow, int C, int c0, T* __restrict gval) {
+                    const T* __restrict drow, int C, int c0, T* __restrict tval) {
     using V = typename Simd<T>::V;
     constexpr int L = Simd<T>::L;
     int e = 0;
@@ -478,7 +503,7 @@ inline void add_wdc(int nev, const typename Simd<T>::V* __restrict ew, const int
             }
         }
         for (int u = 0; u < 4; ++u) {
-            T* out = gval + int64_t(sid[ej[e + u]]) * C + c0;
+            T* out = tval + int64_t(ej[e + u]) * C + c0;
             for (int q = 0; q < NB; ++q) vstore(out + q * L, vload(out + q * L) + acc[u][q]);
         }
     }
@@ -489,7 +514,7 @@ inline void add_wdc(int nev, const typename Simd<T>::V* __restrict ew, const int
             const T wl = ew[e][l];
             for (int q = 0; q < NB; ++q) acc[q] += wl * vload(drow + l * C + c0 + q * L);
         }
-        T* out = gval + int64_t(sid[ej[e]]) * C + c0;
+        T* out = tval + int64_t(ej[e]) * C + c0;
         for (int q = 0; q < NB; ++q) vstore(out + q * L, vload(out + q * L) + acc[q]);
     }
 }
@@ -544,9 +569,10 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
         TileLists<T> tl;
         std::vector<V> tacc;                  // [M][TGEO (+ C if small_c)] lane-vector accumulators
         std::vector<uint8_t> touched;         // [M]
+        std::vector<T> tval;                  // [M][C] the tile's v_values rows (C > 8), zero between tiles
         std::vector<V> dcv(C);                // v_color of the group, channel-major
         std::vector<T> dcrow(size_t(L) * C);  // v_color of the group, pixel-major (zero-padded copy)
-        std::vector<V> e_alpha, e_tb, e_ex, e_g;  // per event of the group
+        std::vector<V> e_alpha, e_tb, e_g;  // per event of the group
         std::vector<K> e_free;
         std::vector<int32_t> e_j;
         const int stride = TGEO + (small_c ? C : 0);
@@ -568,9 +594,10 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
                         tl.gather(in, packed, tile, ty, C >= 8 ? values : nullptr, small_c ? nullptr : gval);
                         const size_t m = tl.sp.size();
                         if (tacc.size() < m * stride) tacc.resize(m * stride);
+                        if (!small_c && tval.size() < m * C) tval.resize(m * C, T(0));  // zero between tiles
                         touched.assign(m, 0);
                         if (e_alpha.size() < m) {
-                            e_alpha.resize(m), e_tb.resize(m), e_ex.resize(m), e_g.resize(m);
+                            e_alpha.resize(m), e_tb.resize(m), e_g.resize(m);
                             e_free.resize(m), e_j.resize(m);
                         }
                         gathered = true;
@@ -588,11 +615,11 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
                     for (int k = 0; k < nrow && rows[k] < jmax; ++k) {
                         const int j = rows[k];
                         const Step<T> st = composite_step(s[j], fy, fx, tr, done);
-                        e_alpha[nev] = st.alpha, e_tb[nev] = st.tb, e_ex[nev] = st.raw * s[j].iop;
+                        e_alpha[nev] = st.alpha, e_tb[nev] = st.tb;
                         e_free[nev] = st.free;
                         e_j[nev] = j;
                         nev += kany(st.take);
-                        if (kany(st.term)) done = K(done | st.term);
+                        if (kany(st.term)) done = kor(done, st.term);
                     }
                     if (nev == 0) continue;
 
@@ -651,8 +678,9 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
                             touched[j] = 1;
                         }
                         const K fr = e_free[e];
-                        const V vo = zero_unless(fr, v_alpha * e_ex[e]);
-                        const V vs = zero_unless(fr, -v_alpha * alpha);  // d alpha / d sigma = -alpha
+                        // free lanes: d alpha / d sigma = -alpha, d alpha / d op = alpha / op (1 / op at the reduce)
+                        const V va = zero_unless(fr, v_alpha * alpha);
+                        const V vs = -va;
                         const T dy = s[j].y - fy;
                         const V dx = s[j].x - fx;
                         const V vsx = vs * dx;
@@ -661,7 +689,7 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
                         ta[2] += vsx * dx;                           // 2 v_conic a
                         ta[3] += vsx * dy;                           // v_conic b
                         ta[4] += vs * (dy * dy);                     // 2 v_conic c
-                        ta[5] += vo;                                 // v_opacity
+                        ta[5] += va;                                 // v_opacity * op
                         ta[6] += w * dD;                             // v_depth
                         if (small_c)
                             for (int q = 0; q < C; ++q) ta[TGEO + q] += w * dcv[q];
@@ -670,11 +698,12 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
                     // (4) v_values_j += sum_l w_l v_color_l
                     if (!small_c) {
                         int c0 = 0;
-                        for (; c0 + 4 * L <= C; c0 += 4 * L) add_wdc<T, 4>(nev, e_tb.data(), e_j.data(), tl.sid.data(), drow, C, c0, gval);
-                        for (; c0 + 2 * L <= C; c0 += 2 * L) add_wdc<T, 2>(nev, e_tb.data(), e_j.data(), tl.sid.data(), drow, C, c0, gval);
-                        for (; c0 + L <= C; c0 += L) add_wdc<T, 1>(nev, e_tb.data(), e_j.data(), tl.sid.data(), drow, C, c0, gval);
+                        T* __restrict tv = tval.data();
+                        for (; c0 + 4 * L <= C; c0 += 4 * L) add_wdc<T, 4>(nev, e_tb.data(), e_j.data(), drow, C, c0, tv);
+                        for (; c0 + 2 * L <= C; c0 += 2 * L) add_wdc<T, 2>(nev, e_tb.data(), e_j.data(), drow, C, c0, tv);
+                        for (; c0 + L <= C; c0 += L) add_wdc<T, 1>(nev, e_tb.data(), e_j.data(), drow, C, c0, tv);
                         for (int e = 0; c0 < C && e < nev; ++e) {  // remainder channels, scalar
-                            T* __restrict out = gval + int64_t(tl.sid[e_j[e]]) * C;
+                            T* __restrict out = tv + int64_t(e_j[e]) * C;
                             for (int l = 0; l < L; ++l) {
                                 const T wl = e_tb[e][l];
                                 for (int q = c0; q < C; ++q) out[q] += wl * drow[l * C + q];
@@ -694,11 +723,14 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
                     gg[2] += T(0.5) * hsum<T>(ta[2]);
                     gg[3] += hsum<T>(ta[3]);
                     gg[4] += T(0.5) * hsum<T>(ta[4]);
-                    gg[5] += hsum<T>(ta[5]);
+                    gg[5] += hsum<T>(ta[5]) * tl.sp[j].iop;
                     gg[6] += hsum<T>(ta[6]);
+                    T* out = gval + int64_t(tl.sid[j]) * C;
                     if (small_c) {
-                        T* out = gval + int64_t(tl.sid[j]) * C;
                         for (int q = 0; q < C; ++q) out[q] += hsum<T>(ta[TGEO + q]);
+                    } else {  // flush the tile's v_values row, leaving the buffer zero for the next tile
+                        T* __restrict tv = tval.data() + int64_t(j) * C;
+                        for (int q = 0; q < C; ++q) out[q] += tv[q], tv[q] = T(0);
                     }
                 }
             }

@@ -222,8 +222,24 @@ inline Simd<float>::V select(__mmask16 k, Simd<float>::V a, Simd<float>::V b) { 
 inline Simd<double>::V select(__mmask8 k, Simd<double>::V a, Simd<double>::V b) { return _mm512_mask_blend_pd(k, b, a); }
 inline Simd<float>::V zero_unless(__mmask16 k, Simd<float>::V a) { return _mm512_maskz_mov_ps(k, a); }
 inline Simd<double>::V zero_unless(__mmask8 k, Simd<double>::V a) { return _mm512_maskz_mov_pd(k, a); }
-template <typename K>
-inline K kandn(K a, K b) { return K(a & ~b); }  // a and not b
+// m and (a op b), in one masked comparison
+inline __mmask16 ge_m(__mmask16 m, Simd<float>::V a, Simd<float>::V b) { return _mm512_mask_cmp_ps_mask(m, a, b, _CMP_GE_OQ); }
+inline __mmask16 le_m(__mmask16 m, Simd<float>::V a, Simd<float>::V b) { return _mm512_mask_cmp_ps_mask(m, a, b, _CMP_LE_OQ); }
+inline __mmask8 ge_m(__mmask8 m, Simd<double>::V a, Simd<double>::V b) { return _mm512_mask_cmp_pd_mask(m, a, b, _CMP_GE_OQ); }
+inline __mmask8 le_m(__mmask8 m, Simd<double>::V a, Simd<double>::V b) { return _mm512_mask_cmp_pd_mask(m, a, b, _CMP_LE_OQ); }
+// a and not b, a or b (in mask registers: the compositing step's loop-carried `done` stays there)
+inline __mmask16 kandn(__mmask16 a, __mmask16 b) { return _mm512_kandn(b, a); }
+inline __mmask16 kor(__mmask16 a, __mmask16 b) { return _mm512_kor(a, b); }
+#if defined(__AVX512DQ__)
+inline __mmask8 kandn(__mmask8 a, __mmask8 b) { return _kandn_mask8(b, a); }
+inline __mmask8 kor(__mmask8 a, __mmask8 b) { return _kor_mask8(a, b); }
+#else
+inline __mmask8 kandn(__mmask8 a, __mmask8 b) { return __mmask8(a & ~b); }
+inline __mmask8 kor(__mmask8 a, __mmask8 b) { return __mmask8(a | b); }
+#endif
+// k ? min(a, b) : 0
+inline Simd<float>::V min_or_zero(__mmask16 k, Simd<float>::V a, Simd<float>::V b) { return _mm512_maskz_min_ps(k, a, b); }
+inline Simd<double>::V min_or_zero(__mmask8 k, Simd<double>::V a, Simd<double>::V b) { return _mm512_maskz_min_pd(k, a, b); }
 template <typename K>
 inline bool kany(K a) { return a != 0; }
 inline bool kall(__mmask16 a) { return a == 0xffff; }
@@ -245,8 +261,16 @@ inline Simd<float>::V select(Simd<float>::M k, Simd<float>::V a, Simd<float>::V 
 inline Simd<double>::V select(Simd<double>::M k, Simd<double>::V a, Simd<double>::V b) { return k ? a : b; }
 inline Simd<float>::V zero_unless(Simd<float>::M k, Simd<float>::V a) { return k ? a : Simd<float>::V{}; }
 inline Simd<double>::V zero_unless(Simd<double>::M k, Simd<double>::V a) { return k ? a : Simd<double>::V{}; }
+template <typename K, typename V>
+inline K ge_m(K m, V a, V b) { return m & (a >= b); }
+template <typename K, typename V>
+inline K le_m(K m, V a, V b) { return m & (a <= b); }
 template <typename K>
 inline K kandn(K a, K b) { return a & ~b; }
+template <typename K>
+inline K kor(K a, K b) { return a | b; }
+template <typename K, typename V>
+inline V min_or_zero(K k, V a, V b) { return k ? (a < b ? a : b) : V{}; }
 template <typename K>
 inline bool kany(K a) { return any(a); }
 template <typename K>
@@ -262,10 +286,11 @@ inline V vmin(V a, V b) { return a < b ? a : b; }
 // (degree 6 in float: 9e-8; degree 11 in double: 3e-16), then the scale by 2^n.
 inline Simd<float>::V vexp2(Simd<float>::V x) {
     using V = Simd<float>::V;
-    x = x > -100.0f ? x : V{} - 100.0f;
 #if defined(__AVX512F__)
+    x = _mm512_max_ps(x, _mm512_set1_ps(-100.0f));
     const V n = _mm512_roundscale_ps(x, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
 #else
+    x = x > -100.0f ? x : V{} - 100.0f;
     const float magic = 12582912.0f;  // 1.5 * 2^23
     const V n = (x + magic) - magic;
 #endif
@@ -288,10 +313,11 @@ inline Simd<float>::V vexp2(Simd<float>::V x) {
 
 inline Simd<double>::V vexp2(Simd<double>::V x) {
     using V = Simd<double>::V;
-    x = x > -1000.0 ? x : V{} - 1000.0;
 #if defined(__AVX512F__)
+    x = _mm512_max_pd(x, _mm512_set1_pd(-1000.0));
     const V n = _mm512_roundscale_pd(x, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
 #else
+    x = x > -1000.0 ? x : V{} - 1000.0;
     const double magic = 6755399441055744.0;  // 1.5 * 2^52
     const V n = (x + magic) - magic;
 #endif
