@@ -635,9 +635,21 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
                     for (int c = 0; c < C; ++c)
                         for (int l = 0; l < L; ++l) dcv[c][l] = drow[l * C + c];
 
-                    // (2) g = <v_color, values_j>, four events at a time
+                    // (2) g = <v_color, values_j>, eight events at a time (each v_color vector loaded once
+                    // for eight FMA chains)
                     {
                         int e = 0;
+                        for (; e + 8 <= nev; e += 8) {
+                            const T* vr[8];
+                            for (int u = 0; u < 8; ++u) vr[u] = values + int64_t(tl.sid[e_j[e + u]]) * C;
+                            V g[8];
+                            for (int u = 0; u < 8; ++u) g[u] = V{};
+                            for (int c = 0; c < C; ++c) {
+                                const V d = dcv[c];
+                                for (int u = 0; u < 8; ++u) g[u] += d * vr[u][c];
+                            }
+                            for (int u = 0; u < 8; ++u) e_g[e + u] = g[u];
+                        }
                         for (; e + 4 <= nev; e += 4) {
                             const T* v0 = values + int64_t(tl.sid[e_j[e]]) * C;
                             const T* v1 = values + int64_t(tl.sid[e_j[e + 1]]) * C;
@@ -730,7 +742,12 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
                         for (int q = 0; q < C; ++q) out[q] += hsum<T>(ta[TGEO + q]);
                     } else {  // flush the tile's v_values row, leaving the buffer zero for the next tile
                         T* __restrict tv = tval.data() + int64_t(j) * C;
-                        for (int q = 0; q < C; ++q) out[q] += tv[q], tv[q] = T(0);
+                        int q = 0;
+                        for (; q + L <= C; q += L) {
+                            vstore(out + q, vload(out + q) + vload(tv + q));
+                            vstore(tv + q, V{});
+                        }
+                        for (; q < C; ++q) out[q] += tv[q], tv[q] = T(0);
                     }
                 }
             }
