@@ -62,6 +62,19 @@ void sort_by_depth(std::vector<int32_t>& ids, const T* depth) {
 }
 
 // ---------------------------------------------------------------------------------------- tiles
+// A SIMD group is a block of BW x BH pixels (4 x 4 for float, 4 x 2 for double): lane l is pixel
+// (l % BW, l / BW) of the block, and the block's rows of BW lanes are its 4-lane sub-blocks. A 2D block
+// meets far fewer splats per pixel than a 16 x 1 row segment (about 62 list entries per 4 x 4 block
+// against 92 per row segment on the standard benchmark scene), and every per-splat step is per group.
+constexpr int BW = 4;
+template <typename T>
+struct Block {
+    static constexpr int L = simd::Simd<T>::L;
+    static constexpr int BH = L / BW;
+    static constexpr int NX = TILE / BW, NY = TILE / BH;
+    static constexpr int N = NX * NY;  // blocks per tile (16 or 32: one bit each in a splat's mask)
+};
+
 template <typename T>
 struct Packed {  // one splat as the compositing loops read it
     T x, y;         // mean2d
@@ -72,6 +85,7 @@ struct Packed {  // one splat as the compositing loops read it
     T lop;          // log2(opacity): op exp(-sigma) = 2^(lop - sigma log2(e))
     T iop;          // 1 / opacity (the backward's exp(-sigma) = alpha / opacity)
     int32_t py0, py1;  // image rows py0 .. py1 (inclusive; empty when py1 < py0) can reach alpha >= ALPHA_MIN
+    int32_t px0, px1;  // and image columns px0 .. px1
 };
 
 // Every splat's packed record, computed once per call and gathered per tile. Called inside the
@@ -87,7 +101,7 @@ void pack_all(const RasterIn<T>& in, std::vector<Packed<T>>& out) {
         s.z = in.depth[g];
         constexpr T log2e = T(1.4426950408889634074);
         s.ha2 = T(0.5) * log2e * s.a, s.b2 = log2e * s.b, s.c2 = T(0.5) * log2e * s.c;
-        s.py0 = 0, s.py1 = -1;
+        s.py0 = 0, s.py1 = -1, s.px0 = 0, s.px1 = -1;
         if (s.op > 0) {
             const T ln_op = std::log(s.op);
             s.lop = log2e * ln_op;
@@ -97,14 +111,18 @@ void pack_all(const RasterIn<T>& in, std::vector<Packed<T>>& out) {
             const T thr = ln_op - T(std::log(ALPHA_MIN)) + T(1e-4);
             const T lim = thr + T(1e-3) + T(1e-4) * std::abs(thr);
             // on a row at offset dy the smallest sigma is 0.5 q dy^2 with q = c - b^2 / a (> 0): rows py
-            // with |y - (py + 0.5)| <= half_h
-            const T q = s.c - s.b * s.b / s.a;
+            // with |y - (py + 0.5)| <= half_h; columns likewise with a - b^2 / c
+            const T q = s.c - s.b * s.b / s.a, qx = s.a - s.b * s.b / s.c;
             if (lim >= 0) {
-                const T half_h = q > 0 ? std::sqrt(2 * lim / q) : std::numeric_limits<T>::infinity();
+                constexpr T inf = std::numeric_limits<T>::infinity(), big = T(1 << 30);
+                const T half_h = q > 0 ? std::sqrt(2 * lim / q) : inf;
+                const T half_w = qx > 0 ? std::sqrt(2 * lim / qx) : inf;
                 const T lo = std::ceil(s.y - T(0.5) - half_h), hi = std::floor(s.y - T(0.5) + half_h);
-                constexpr T big = T(1 << 30);
+                const T le = std::ceil(s.x - T(0.5) - half_w), ri = std::floor(s.x - T(0.5) + half_w);
                 s.py0 = int32_t(std::max(T(-1), std::min(big, lo)));
                 s.py1 = int32_t(std::max(T(-2), std::min(big, hi)));
+                s.px0 = int32_t(std::max(T(-1), std::min(big, le)));
+                s.px1 = int32_t(std::max(T(-2), std::min(big, ri)));
             }
         } else {
             s.lop = -std::numeric_limits<T>::infinity();
@@ -113,25 +131,28 @@ void pack_all(const RasterIn<T>& in, std::vector<Packed<T>>& out) {
     }
 }
 
-// A tile's splats in depth order, and for each of its rows the list of those that can reach it.
+// A tile's splats in depth order, and for each of its pixel blocks the list of those that can reach it
+// (the splat's row and column ranges meet the block's).
 template <typename T>
 struct TileLists {
+    static constexpr int NB = Block<T>::N;
     std::vector<Packed<T>> sp;
     std::vector<int32_t> sid;
-    int row_off[TILE + 1];
-    std::vector<int32_t> row_idx;
-    std::vector<int32_t> rmask;  // per splat of the tile: bit r set when it can reach the tile's row r
+    int blk_off[NB + 1];
+    std::vector<int32_t> blk_idx;
+    std::vector<int32_t> bmask;  // per splat of the tile: bit (by NX + bx) set when it can reach block (bx, by)
 
     // rows of the [N, C] arrays in `pf` (up to 2, may be null) are prefetched for the tile's splats: their
     // first touch is a random access that otherwise stalls on the last-level cache
-    void gather(const RasterIn<T>& in, const std::vector<Packed<T>>& packed, int tile, int ty,
+    void gather(const RasterIn<T>& in, const std::vector<Packed<T>>& packed, int tile, int tx, int ty,
                 const T* pf0 = nullptr, const T* pf1 = nullptr) {
+        constexpr int BH = Block<T>::BH, NX = Block<T>::NX;
         const int64_t b = in.offsets[tile], m = in.offsets[tile + 1] - b;
         const int64_t mp = (m + 15) / 16 * 16;
         sp.resize(size_t(m));
         sid.resize(size_t(m));
-        rmask.assign(size_t(mp), 0);
-        const int top = ty * TILE;
+        bmask.assign(size_t(mp), 0);
+        const int top = ty * TILE, left = tx * TILE;
         const size_t row = size_t(in.channels) * sizeof(T);
         for (int64_t j = 0; j < m; ++j) {
             if (j + 16 < m) __builtin_prefetch(&packed[in.ids[b + j + 16]]);
@@ -143,37 +164,44 @@ struct TileLists {
                 __builtin_prefetch(reinterpret_cast<const char*>(pf0 + int64_t(g) * in.channels) + off);
             for (size_t off = 0; pf1 && off < row; off += 64)
                 __builtin_prefetch(reinterpret_cast<const char*>(pf1 + int64_t(g) * in.channels) + off, 1);
-            const int a = std::max(0, s.py0 - top), e = std::min(TILE - 1, s.py1 - top);
-            if (e >= a) rmask[j] = int32_t((2u << e) - (1u << a));
+            const int ra = std::max(0, s.py0 - top), re = std::min(TILE - 1, s.py1 - top);
+            const int ca = std::max(0, s.px0 - left), ce = std::min(TILE - 1, s.px1 - left);
+            if (re >= ra && ce >= ca) {
+                const int rb0 = ra / BH, rb1 = re / BH, cb0 = ca / BW, cb1 = ce / BW;
+                const uint32_t cols = (2u << cb1) - (1u << cb0);  // NX = 4 bits per block row
+                // one bit per block row rb0 .. rb1, at positions NX rb; times `cols` spreads it (no carries)
+                const uint32_t rows = (0x11111111u >> (NX * (7 - rb1))) & (~0u << (NX * rb0));
+                bmask[j] = int32_t(cols * rows);
+            }
         }
 #if defined(__AVX512F__)
-        // row by row: compress the indices of the splats whose mask has the row's bit, 16 at a time
-        row_idx.resize(size_t(m) * TILE + 16);  // an upper bound; + 16: the vector stores write past the end
-        int32_t* __restrict o = row_idx.data();
+        // block by block: compress the indices of the splats whose mask has the block's bit, 16 at a time
+        blk_idx.resize(size_t(m) * NB + 16);  // an upper bound; + 16: the vector stores write past the end
+        int32_t* __restrict o = blk_idx.data();
         const __m512i iota = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-        for (int r = 0; r < TILE; ++r) {
-            row_off[r] = int(o - row_idx.data());
-            const __m512i bit = _mm512_set1_epi32(1 << r);
+        for (int r = 0; r < NB; ++r) {
+            blk_off[r] = int(o - blk_idx.data());
+            const __m512i bit = _mm512_set1_epi32(int32_t(1u << r));
             for (int64_t j0 = 0; j0 < mp; j0 += 16) {
-                const __mmask16 k = _mm512_test_epi32_mask(_mm512_loadu_si512(rmask.data() + j0), bit);
+                const __mmask16 k = _mm512_test_epi32_mask(_mm512_loadu_si512(bmask.data() + j0), bit);
                 const __m512i jv = _mm512_add_epi32(iota, _mm512_set1_epi32(int32_t(j0)));
                 _mm512_storeu_si512(o, _mm512_maskz_compress_epi32(k, jv));
                 o += __builtin_popcount(k);
             }
         }
-        row_off[TILE] = int(o - row_idx.data());
+        blk_off[NB] = int(o - blk_idx.data());
 #else
-        int cnt[TILE] = {0};
+        int cnt[NB] = {0};
         for (int64_t j = 0; j < m; ++j)
-            for (uint32_t bits = uint32_t(rmask[j]); bits; bits &= bits - 1) ++cnt[__builtin_ctz(bits)];
-        row_off[0] = 0;
-        for (int r = 0; r < TILE; ++r) row_off[r + 1] = row_off[r] + cnt[r];
-        row_idx.resize(size_t(row_off[TILE]));
-        int cur[TILE];
-        for (int r = 0; r < TILE; ++r) cur[r] = row_off[r];
-        for (int64_t j = 0; j < m; ++j)  // ascending j: every row's list is in depth order
-            for (uint32_t bits = uint32_t(rmask[j]); bits; bits &= bits - 1)
-                row_idx[size_t(cur[__builtin_ctz(bits)]++)] = int32_t(j);
+            for (uint32_t bits = uint32_t(bmask[j]); bits; bits &= bits - 1) ++cnt[__builtin_ctz(bits)];
+        blk_off[0] = 0;
+        for (int r = 0; r < NB; ++r) blk_off[r + 1] = blk_off[r] + cnt[r];
+        blk_idx.resize(size_t(blk_off[NB]));
+        int cur[NB];
+        for (int r = 0; r < NB; ++r) cur[r] = blk_off[r];
+        for (int64_t j = 0; j < m; ++j)  // ascending j: every block's list is in depth order
+            for (uint32_t bits = uint32_t(bmask[j]); bits; bits &= bits - 1)
+                blk_idx[size_t(cur[__builtin_ctz(bits)]++)] = int32_t(j);
 #endif
     }
 };
@@ -294,15 +322,13 @@ struct Step {
 };
 
 template <typename T>
-inline Step<T> composite_step(const Packed<T>& s, T fy, const typename Simd<T>::V& fx, typename Simd<T>::V& tr,
-                              typename Mask<T>::K done) {
+inline Step<T> composite_step(const Packed<T>& s, const typename Simd<T>::V& fx, const typename Simd<T>::V& fy,
+                              typename Simd<T>::V& tr, typename Mask<T>::K done) {
     using V = typename Simd<T>::V;
     using K = typename Mask<T>::K;
     Step<T> o;
-    const T dy = s.y - fy;
-    const T by = s.b2 * dy, cy = s.c2 * dy * dy;
-    const V dx = s.x - fx;
-    const V s2 = (s.ha2 * dx + by) * dx + cy;  // sigma log2(e)
+    const V dx = s.x - fx, dy = s.y - fy;
+    const V s2 = (s.ha2 * dx + s.b2 * dy) * dx + (s.c2 * dy) * dy;  // sigma log2(e)
     o.raw = vexp2(s.lop - s2);
     const K ok = ge_m(kandn(ge(s2, V{}), done), o.raw, V{} + T(ALPHA_MIN));
     const V alpha = min_or_zero(ok, o.raw, V{} + T(ALPHA_MAX));
@@ -327,7 +353,8 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
     using M = typename S::M;
     using K = typename Mask<T>::K;
     constexpr int L = S::L;
-    constexpr int NBLK = L / 4;
+    constexpr int BH = Block<T>::BH;
+    constexpr int NBLK = BH;  // 4-lane sub-blocks (block rows) of a group
     const int C = CC > 0 ? CC : in.channels;
     const bool deferred = CC > 0 ? CC >= 16 : C >= 16;
     const int W = in.width, H = in.height;
@@ -335,7 +362,7 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
     const int n_tiles = tiles_x * tiles_y;
     const T* __restrict values = in.values;
     std::vector<Packed<T>> packed(size_t(in.n));
-    const V lanes = lane_offsets<T>();
+    const V lane_x = lane_offsets<T>(BW, 0), lane_y = lane_offsets<T>(BW, 1);
 #pragma omp parallel num_threads(threads)
     {
         pack_all(in, packed);
@@ -354,7 +381,7 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
 #pragma omp for schedule(dynamic, 1)
         for (int tile = 0; tile < n_tiles; ++tile) {
             const int ty = tile / tiles_x, tx = tile % tiles_x;
-            tl.gather(in, packed, tile, ty, C >= 8 ? values : nullptr);
+            tl.gather(in, packed, tile, tx, ty, C >= 8 ? values : nullptr);
             const Packed<T>* __restrict s = tl.sp.data();
             const int32_t* __restrict sid = tl.sid.data();
             if (deferred) {
@@ -364,15 +391,16 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
                 blk.resize(size_t(NBLK) * blk_stride);
                 ev_bits.resize(tl.sp.size() + 32);
             }
-            for (int iy = 0; iy < TILE; ++iy) {
-                const int py = ty * TILE + iy;
-                if (py >= H) break;
-                const T fy = T(py) + T(0.5);
-                const int32_t* rows = tl.row_idx.data() + tl.row_off[iy];
-                const int nrow = tl.row_off[iy + 1] - tl.row_off[iy];
-                for (int x0 = tx * TILE; x0 < std::min(W, (tx + 1) * TILE); x0 += L) {
-                    const V fx = lanes + (T(x0) + T(0.5));
-                    K done = ge(lanes + T(x0), V{} + T(W));  // lanes beyond the image never take part
+            for (int bi = 0; bi < Block<T>::N; ++bi) {
+                const int x0 = tx * TILE + (bi % Block<T>::NX) * BW;
+                const int y0 = ty * TILE + (bi / Block<T>::NX) * BH;
+                if (x0 >= W || y0 >= H) continue;
+                const int32_t* rows = tl.blk_idx.data() + tl.blk_off[bi];
+                const int nrow = tl.blk_off[bi + 1] - tl.blk_off[bi];
+                {
+                    const V fx = lane_x + (T(x0) + T(0.5)), fy = lane_y + (T(y0) + T(0.5));
+                    // lanes beyond the image never take part
+                    K done = kor(ge(lane_x + T(x0), V{} + T(W)), ge(lane_y + T(y0), V{} + T(H)));
                     V fixed_acc[CC > 0 && CC < 16 ? CC : 1];
                     V* __restrict acc = CC > 0 ? fixed_acc : dyn_acc.data();
                     if (!deferred)
@@ -384,13 +412,13 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
                         for (int l = 0; l < L; ++l) vtw[l] = V{}, vti[l] = M{} - 1;
                     int nev = 0;
                     int bcnt[NBLK] = {0};
-                    for (int k = 0; k < nrow; ++k) {  // branch-free over the row's list
+                    for (int k = 0; k < nrow; ++k) {  // branch-free over the block's list
                         const int j = rows[k];
-                        const Step<T> st = composite_step(s[j], fy, fx, tr, done);
+                        const Step<T> st = composite_step(s[j], fx, fy, tr, done);
                         const V w = st.alpha * st.tb;
                         last = select(st.take, V{} + T(j + 1), last);
                         dacc += w * s[j].z;
-                        if (deferred) {  // events where some lane takes the splat, and per 4-lane block
+                        if (deferred) {  // events where some lane takes the splat, and which lanes
                             const uint32_t bits = kbits(st.take);
                             ev_w[nev] = w;
                             ev_id[nev] = sid[j];
@@ -419,9 +447,8 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
                             if (kall(done)) break;
                         }
                     }
-                    const int nl = std::min(L, W - x0);
-                    const int64_t pix0 = int64_t(py) * W + x0;
-                    if (deferred) {  // per 4-lane block, the events in which some of its lanes take part
+                    const int nx = std::min(BW, W - x0);  // valid lanes per block row
+                    if (deferred) {  // per block row (4 lanes), the events in which some of its lanes take part
                         for (int q = 0; q < NBLK; ++q) {
                             int32_t* o = blk.data() + q * blk_stride;
                             const uint32_t sel = 15u << (4 * q);
@@ -447,20 +474,23 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
                             bcnt[q] = n;
 #endif
                         }
-                        for (int l0 = 0; l0 < nl; l0 += 4) {
+                        for (int q = 0; q < BH && y0 + q < H; ++q) {
+                            const int64_t pixq = int64_t(y0 + q) * W + x0;
                             T* outs[4];
-                            for (int l = 0; l < 4; ++l) outs[l] = color + (pix0 + std::min(l0 + l, nl - 1)) * C;
-                            gather_axpy4<T>(bcnt[l0 / 4], blk.data() + (l0 / 4) * blk_stride, ev_w.data(),
-                                            ev_id.data(), l0, std::min(4, nl - l0), values, C, outs);
+                            for (int l = 0; l < 4; ++l) outs[l] = color + (pixq + std::min(l, nx - 1)) * C;
+                            gather_axpy4<T>(bcnt[q], blk.data() + q * blk_stride, ev_w.data(), ev_id.data(), 4 * q,
+                                            nx, values, C, outs);
                         }
                     } else {
-                        for (int l = 0; l < nl; ++l) {
-                            T* out = color + (pix0 + l) * C;
+                        for (int l = 0; l < L; ++l) {
+                            if (l % BW >= nx || y0 + l / BW >= H) continue;
+                            T* out = color + (int64_t(y0 + l / BW) * W + x0 + l % BW) * C;
                             for (int c = 0; c < C; ++c) out[c] = acc[c][l];
                         }
                     }
-                    for (int l = 0; l < nl; ++l) {
-                        const int64_t pix = pix0 + l;
+                    for (int l = 0; l < L; ++l) {
+                        if (l % BW >= nx || y0 + l / BW >= H) continue;
+                        const int64_t pix = int64_t(y0 + l / BW) * W + x0 + l % BW;
                         t_final[pix] = tr[l];
                         depth_sum[pix] = dacc[l];
                         n_contrib[pix] = int32_t(last[l]);
@@ -546,7 +576,8 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
     const T* __restrict values = in.values;
     threads = std::max(1, std::min(threads, n_tiles));
     std::vector<Packed<T>> packed(size_t(in.n));
-    const V lanes = lane_offsets<T>();
+    constexpr int BH = Block<T>::BH;
+    const V lane_x = lane_offsets<T>(BW, 0), lane_y = lane_offsets<T>(BW, 1);
     std::vector<std::vector<T>> geo_bufs, val_bufs;
     int team = 1;
 #pragma omp parallel num_threads(threads)
@@ -580,18 +611,18 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
         for (int tile = 0; tile < n_tiles; ++tile) {
             const int ty = tile / tiles_x, tx = tile % tiles_x;
             bool gathered = false;
-            for (int iy = 0; iy < TILE; ++iy) {
-                const int py = ty * TILE + iy;
-                if (py >= H) break;
-                const T fy = T(py) + T(0.5);
-                for (int x0 = tx * TILE; x0 < std::min(W, (tx + 1) * TILE); x0 += L) {
-                    const int nl = std::min(L, W - x0);
-                    const int64_t pix0 = int64_t(py) * W + x0;
+            for (int bi = 0; bi < Block<T>::N; ++bi) {
+                const int x0 = tx * TILE + (bi % Block<T>::NX) * BW;
+                const int y0 = ty * TILE + (bi / Block<T>::NX) * BH;
+                if (x0 >= W || y0 >= H) continue;
+                const int nx = std::min(BW, W - x0), ny = std::min(BH, H - y0);  // valid columns, rows
+                {
                     int jmax = 0;
-                    for (int l = 0; l < nl; ++l) jmax = std::max(jmax, n_contrib[pix0 + l]);
+                    for (int q = 0; q < ny; ++q)
+                        for (int l = 0; l < nx; ++l) jmax = std::max(jmax, n_contrib[int64_t(y0 + q) * W + x0 + l]);
                     if (jmax == 0) continue;
                     if (!gathered) {
-                        tl.gather(in, packed, tile, ty, C >= 8 ? values : nullptr, small_c ? nullptr : gval);
+                        tl.gather(in, packed, tile, tx, ty, C >= 8 ? values : nullptr, small_c ? nullptr : gval);
                         const size_t m = tl.sp.size();
                         if (tacc.size() < m * stride) tacc.resize(m * stride);
                         if (!small_c && tval.size() < m * C) tval.resize(m * C, T(0));  // zero between tiles
@@ -603,18 +634,18 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
                         gathered = true;
                     }
                     const Packed<T>* __restrict s = tl.sp.data();
-                    const int32_t* rows = tl.row_idx.data() + tl.row_off[iy];
-                    const int nrow = tl.row_off[iy + 1] - tl.row_off[iy];
-                    const V fx = lanes + (T(x0) + T(0.5));
+                    const int32_t* rows = tl.blk_idx.data() + tl.blk_off[bi];
+                    const int nrow = tl.blk_off[bi + 1] - tl.blk_off[bi];
+                    const V fx = lane_x + (T(x0) + T(0.5)), fy = lane_y + (T(y0) + T(0.5));
 
                     // (1) forward recomputation, identical to the forward kernel's decisions
                     // (events where no lane takes the splat are dropped: they contribute nothing)
                     V tr = V{} + T(1);
-                    K done = ge(lanes + T(x0), V{} + T(W));
+                    K done = kor(ge(lane_x + T(x0), V{} + T(W)), ge(lane_y + T(y0), V{} + T(H)));
                     int nev = 0;
                     for (int k = 0; k < nrow && rows[k] < jmax; ++k) {
                         const int j = rows[k];
-                        const Step<T> st = composite_step(s[j], fy, fx, tr, done);
+                        const Step<T> st = composite_step(s[j], fx, fy, tr, done);
                         e_alpha[nev] = st.alpha, e_tb[nev] = st.tb;
                         e_free[nev] = st.free;
                         e_j[nev] = j;
@@ -623,15 +654,20 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
                     }
                     if (nev == 0) continue;
 
-                    // the group's cotangents
+                    // the group's cotangents, pixel-major rows (zero for lanes outside the image)
                     V dT = V{}, dD = V{};
-                    for (int l = 0; l < nl; ++l) dT[l] = v_t_final[pix0 + l], dD[l] = v_depth_sum[pix0 + l];
-                    const T* __restrict drow = v_color + pix0 * C;  // pixel-major rows of the group
-                    if (nl < L) {  // partial group at the image border: zero-padded copy
-                        std::memcpy(dcrow.data(), drow, sizeof(T) * size_t(nl) * C);
-                        std::fill(dcrow.begin() + size_t(nl) * C, dcrow.end(), T(0));
-                        drow = dcrow.data();
+                    for (int l = 0; l < L; ++l) {
+                        if (l % BW >= nx || l / BW >= ny) continue;
+                        const int64_t pix = int64_t(y0 + l / BW) * W + x0 + l % BW;
+                        dT[l] = v_t_final[pix], dD[l] = v_depth_sum[pix];
                     }
+                    for (int q = 0; q < BH; ++q) {
+                        T* dst = dcrow.data() + size_t(q) * BW * C;
+                        const int n_ok = q < ny ? nx : 0;
+                        if (n_ok) std::memcpy(dst, v_color + (int64_t(y0 + q) * W + x0) * C, sizeof(T) * size_t(n_ok) * C);
+                        if (n_ok < BW) std::fill(dst + size_t(n_ok) * C, dst + size_t(BW) * C, T(0));
+                    }
+                    const T* __restrict drow = dcrow.data();
                     for (int c = 0; c < C; ++c)
                         for (int l = 0; l < L; ++l) dcv[c][l] = drow[l * C + c];
 
@@ -693,14 +729,13 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
                         // free lanes: d alpha / d sigma = -alpha, d alpha / d op = alpha / op (1 / op at the reduce)
                         const V va = zero_unless(fr, v_alpha * alpha);
                         const V vs = -va;
-                        const T dy = s[j].y - fy;
-                        const V dx = s[j].x - fx;
-                        const V vsx = vs * dx;
-                        ta[0] += s[j].a * vsx + (s[j].b * dy) * vs;  // v_mean2d x
-                        ta[1] += s[j].b * vsx + (s[j].c * dy) * vs;  // v_mean2d y
-                        ta[2] += vsx * dx;                           // 2 v_conic a
-                        ta[3] += vsx * dy;                           // v_conic b
-                        ta[4] += vs * (dy * dy);                     // 2 v_conic c
+                        const V dx = s[j].x - fx, dy = s[j].y - fy;
+                        const V vsx = vs * dx, vsy = vs * dy;
+                        ta[0] += s[j].a * vsx + s[j].b * vsy;  // v_mean2d x
+                        ta[1] += s[j].b * vsx + s[j].c * vsy;  // v_mean2d y
+                        ta[2] += vsx * dx;                     // 2 v_conic a
+                        ta[3] += vsx * dy;                     // v_conic b
+                        ta[4] += vsy * dy;                     // 2 v_conic c
                         ta[5] += va;                                 // v_opacity * op
                         ta[6] += w * dD;                             // v_depth
                         if (small_c)

@@ -169,6 +169,14 @@ inline typename Simd<T>::V lane_offsets() {
     return v;
 }
 
+// lanes as a block `width` wide: the column (axis 0: l % width) or row (axis 1: l / width) of each lane
+template <typename T>
+inline typename Simd<T>::V lane_offsets(int width, int axis) {
+    typename Simd<T>::V v;
+    for (int l = 0; l < Simd<T>::L; ++l) v[l] = T(axis == 0 ? l % width : l / width);
+    return v;
+}
+
 
 // lane-wise sqrt and floor (the compiler turns these loops into vsqrtps / vrndscaleps)
 inline Simd<float>::V vsqrt(Simd<float>::V x) {
