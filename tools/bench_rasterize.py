@@ -5,7 +5,9 @@
 
 Workloads:
   * standard: 256x256, about 30 contributing splats per pixel (measured and reported), C = 3, 32, 256,
-    forward and forward+backward, cpp backend at 1 and 2 threads and the torch reference;
+    forward and forward+backward, cpp backend at 1 and 2 threads and the torch reference; the backward
+    gets fixed random cotangents on values and alpha (torch.autograd.backward with grad_tensors, so no
+    loss arithmetic over the [H, W, C] image is timed with it);
   * 800x600 with 1e5 splats (C = 3 and 32; cpp only: the reference would take minutes), and the
     forward-only top-k path (values [N, 1], K = 16) as the grouping stage calls it;
   * projection of 1e6 splats (the core's project_fwd, and the torch reference's projection), next to a
@@ -84,9 +86,9 @@ def render_fns(tensors, cam, backend: str):
     def fwd():
         return rasterize(*leaves, *cam, backend=backend)
 
-    def fwd_bwd():
+    def fwd_bwd():  # random cotangents on values and alpha, passed straight to the backward
         out = rasterize(*leaves, *cam, backend=backend)
-        ((out.values * cv).sum() + (out.alpha * ca).sum()).backward()
+        torch.autograd.backward([out.values, out.alpha], [cv, ca])
         for t in leaves:
             t.grad = None
 
