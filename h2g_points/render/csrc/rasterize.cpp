@@ -2,17 +2,22 @@
 // Mirrors bin_tiles() and rasterize() in h2g_points/render/_torch_impl.py.
 //
 // Work is split by 16x16 tiles (OpenMP dynamic schedule). A tile gathers its splats (depth order) into
-// a small array and, for each of its rows, the list of splats whose ellipse can reach that row; each row
-// is processed in SIMD groups of L pixels (16 floats or 8 doubles) that walk the row's list together.
-// The forward stores the final transmittance and the number of list entries up to the last contributor.
-// The backward recomputes the group's forward with the same step function (so the same decisions and
-// the exact T, no division), then walks the group's events back to front with suffix recurrences.
-// Gradients go to per-tile lane-vector accumulators and per-thread buffers summed at the end (no atomics).
+// a small array and, for each of its pixel blocks (4x4 for float, 4x2 for double: one SIMD group of
+// L = 16 or 8 lanes), the list of splats whose alpha >= 1/255 ellipse can reach the block (its row and
+// column ranges, computed once per splat). A group walks its block's list with branch-free steps: op
+// exp(-sigma) is one exp2 with log2(op) and log2(e) folded in, and the cut-offs live in AVX-512 mask
+// registers where the build has them. The forward records only the events some lane takes and sums the
+// value channels per block row (4 lanes) over the events of that row. It stores the final transmittance
+// and the number of list entries up to the last contributor. The backward recomputes the group's
+// forward with the same step function (so the same decisions and the exact T, no division), then walks
+// the group's events back to front with suffix recurrences. Gradients go to per-tile lane-vector
+// accumulators and a tile-local v_values buffer, then per-thread buffers summed at the end (no atomics).
 
 #include <algorithm>
 #include <cmath>
 #include <cstring>
 #include <limits>
+#include <memory>
 #include <type_traits>
 
 #include "rasterize.h"
@@ -91,7 +96,7 @@ struct Packed {  // one splat as the compositing loops read it
 // Every splat's packed record, computed once per call and gathered per tile. Called inside the
 // kernel's parallel region: the loop is shared among its threads (ends with a barrier).
 template <typename T>
-void pack_all(const RasterIn<T>& in, std::vector<Packed<T>>& out) {
+void pack_all(const RasterIn<T>& in, Packed<T>* __restrict out) {
 #pragma omp for schedule(static)
     for (int64_t g = 0; g < in.n; ++g) {
         Packed<T>& s = out[g];
@@ -144,7 +149,7 @@ struct TileLists {
 
     // rows of the [N, C] arrays in `pf` (up to 2, may be null) are prefetched for the tile's splats: their
     // first touch is a random access that otherwise stalls on the last-level cache
-    void gather(const RasterIn<T>& in, const std::vector<Packed<T>>& packed, int tile, int tx, int ty,
+    void gather(const RasterIn<T>& in, const Packed<T>* __restrict packed, int tile, int tx, int ty,
                 const T* pf0 = nullptr, const T* pf1 = nullptr) {
         constexpr int BH = Block<T>::BH, NX = Block<T>::NX;
         const int64_t b = in.offsets[tile], m = in.offsets[tile + 1] - b;
@@ -361,7 +366,9 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
     const int tiles_x = (W + TILE - 1) / TILE, tiles_y = (H + TILE - 1) / TILE;
     const int n_tiles = tiles_x * tiles_y;
     const T* __restrict values = in.values;
-    std::vector<Packed<T>> packed(size_t(in.n));
+    // every record is written by pack_all: no zero-filling of the buffer
+    const std::unique_ptr<Packed<T>[]> packed_buf(new Packed<T>[size_t(in.n) + 1]);
+    Packed<T>* const packed = packed_buf.get();
     const V lane_x = lane_offsets<T>(BW, 0), lane_y = lane_offsets<T>(BW, 1);
 #pragma omp parallel num_threads(threads)
     {
@@ -575,7 +582,9 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
     const int64_t n = in.n;
     const T* __restrict values = in.values;
     threads = std::max(1, std::min(threads, n_tiles));
-    std::vector<Packed<T>> packed(size_t(in.n));
+    // every record is written by pack_all: no zero-filling of the buffer
+    const std::unique_ptr<Packed<T>[]> packed_buf(new Packed<T>[size_t(in.n) + 1]);
+    Packed<T>* const packed = packed_buf.get();
     constexpr int BH = Block<T>::BH;
     const V lane_x = lane_offsets<T>(BW, 0), lane_y = lane_offsets<T>(BW, 1);
     std::vector<std::vector<T>> geo_bufs, val_bufs;
