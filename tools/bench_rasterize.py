@@ -19,6 +19,7 @@ after is recorded.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import sys
@@ -62,16 +63,24 @@ CPU_MS: list[float] = []  # process CPU time per call of the last timeit (all th
 
 
 def timeit(fn, repeats: int, warmup: int = 1) -> tuple[float, float]:
-    """(median, min) wall milliseconds per call; CPU_MS[0] gets the median process CPU ms per call."""
+    """(median, min) wall milliseconds per call; CPU_MS[0] gets the median process CPU ms per call.
+
+    The garbage collector is off while timing (as the standard library's timeit does): otherwise its
+    full collections over the interpreter's objects (torch, numpy) land in random repeats."""
     for _ in range(warmup):
         fn()
     ts, cs = [], []
-    for _ in range(repeats):
-        c = time.process_time()
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-        cs.append(time.process_time() - c)
+    gc.collect()
+    gc.disable()
+    try:
+        for _ in range(repeats):
+            c = time.process_time()
+            t = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t)
+            cs.append(time.process_time() - c)
+    finally:
+        gc.enable()
     CPU_MS[:] = [float(np.median(cs) * 1e3)]
     return float(np.median(ts) * 1e3), float(np.min(ts) * 1e3)
 
