@@ -234,7 +234,11 @@ inline void topk_insert(T* tw, int32_t* ti, int& cnt, int k, T w, int32_t id) {
 // lanes moved up by one; lane 0 takes lane 0 of `first`
 #if defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 12)
 inline Simd<float>::M shift_right(Simd<float>::M v, Simd<float>::M first) {
+#if defined(__AVX512F__)
     return __builtin_shufflevector(v, first, 16, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14);
+#else
+    return __builtin_shufflevector(v, first, 8, 0, 1, 2, 3, 4, 5, 6);
+#endif
 }
 inline Simd<double>::M shift_right(Simd<double>::M v, Simd<double>::M first) {
     return __builtin_shufflevector(v, first, 8, 0, 1, 2, 3, 4, 5, 6);

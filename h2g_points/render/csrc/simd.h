@@ -14,6 +14,9 @@ namespace simd {
 
 template <typename T>
 struct Simd;
+// float: 16 lanes (one zmm) with AVX-512; 8 lanes (one ymm) otherwise, so that an AVX2 build keeps
+// its accumulators in registers. double keeps 8 lanes (two ymm without AVX-512): it is the test path.
+#if defined(__AVX512F__)
 template <>
 struct Simd<float> {
     typedef float V __attribute__((vector_size(64)));
@@ -21,6 +24,15 @@ struct Simd<float> {
     typedef float H __attribute__((vector_size(32)));
     static constexpr int L = 16;
 };
+#else
+template <>
+struct Simd<float> {
+    typedef float V __attribute__((vector_size(32)));
+    typedef int32_t M __attribute__((vector_size(32)));
+    typedef float H __attribute__((vector_size(16)));
+    static constexpr int L = 8;
+};
+#endif
 template <>
 struct Simd<double> {
     typedef double V __attribute__((vector_size(64)));
@@ -38,9 +50,11 @@ inline bool any(const M& m) {
 #elif defined(__AVX2__)
     __m256i a, b;
     std::memcpy(&a, &m, 32);
-    std::memcpy(&b, reinterpret_cast<const char*>(&m) + 32, 32);
-    const __m256i o = _mm256_or_si256(a, b);
-    return !_mm256_testz_si256(o, o);
+    if constexpr (sizeof(M) == 64) {
+        std::memcpy(&b, reinterpret_cast<const char*>(&m) + 32, 32);
+        a = _mm256_or_si256(a, b);
+    }
+    return !_mm256_testz_si256(a, a);
 #else
     uint64_t u[sizeof(M) / 8];
     std::memcpy(u, &m, sizeof(M));
@@ -59,11 +73,15 @@ inline uint32_t bitmask(const Simd<float>::M& m) {
 #elif defined(__AVX2__)
     __m256 a, b;
     std::memcpy(&a, &m, 32);
-    std::memcpy(&b, reinterpret_cast<const char*>(&m) + 32, 32);
-    return uint32_t(_mm256_movemask_ps(a)) | (uint32_t(_mm256_movemask_ps(b)) << 8);
+    if constexpr (sizeof(m) == 32) {
+        return uint32_t(_mm256_movemask_ps(a));
+    } else {
+        std::memcpy(&b, reinterpret_cast<const char*>(&m) + 32, 32);
+        return uint32_t(_mm256_movemask_ps(a)) | (uint32_t(_mm256_movemask_ps(b)) << 8);
+    }
 #else
     uint32_t bits = 0;
-    for (int l = 0; l < 16; ++l) bits |= uint32_t(m[l] != 0) << l;
+    for (int l = 0; l < Simd<float>::L; ++l) bits |= uint32_t(m[l] != 0) << l;
     return bits;
 #endif
 }
@@ -99,7 +117,7 @@ inline T hsum(const typename Simd<T>::V& v) {
     const H s = lo + hi;
     T o[sizeof(H) / sizeof(T)];
     std::memcpy(o, &s, sizeof(H));
-    if constexpr (sizeof(T) == 4) {
+    if constexpr (sizeof(H) / sizeof(T) == 8) {
         return ((o[0] + o[4]) + (o[1] + o[5])) + ((o[2] + o[6]) + (o[3] + o[7]));
     } else {
         return (o[0] + o[2]) + (o[1] + o[3]);
@@ -181,7 +199,7 @@ inline typename Simd<T>::V lane_offsets(int width, int axis) {
 // lane-wise sqrt and floor (the compiler turns these loops into vsqrtps / vrndscaleps)
 inline Simd<float>::V vsqrt(Simd<float>::V x) {
     Simd<float>::V r;
-    for (int l = 0; l < 16; ++l) r[l] = std::sqrt(x[l]);
+    for (int l = 0; l < Simd<float>::L; ++l) r[l] = std::sqrt(x[l]);
     return r;
 }
 inline Simd<double>::V vsqrt(Simd<double>::V x) {
@@ -191,7 +209,7 @@ inline Simd<double>::V vsqrt(Simd<double>::V x) {
 }
 inline Simd<float>::V vfloor(Simd<float>::V x) {
     Simd<float>::V r;
-    for (int l = 0; l < 16; ++l) r[l] = std::floor(x[l]);
+    for (int l = 0; l < Simd<float>::L; ++l) r[l] = std::floor(x[l]);
     return r;
 }
 inline Simd<double>::V vfloor(Simd<double>::V x) {
@@ -313,8 +331,7 @@ inline Simd<float>::V vexp2(Simd<float>::V x) {
     return _mm512_scalef_ps(p, n);
 #else
     using M = Simd<float>::M;
-    M ni;
-    for (int l = 0; l < 16; ++l) ni[l] = int32_t(n[l]);
+    const M ni = __builtin_convertvector(n, M);
     return p * (V)((ni + 127) << 23);
 #endif
 }
@@ -345,8 +362,7 @@ inline Simd<double>::V vexp2(Simd<double>::V x) {
     return _mm512_scalef_pd(p, n);
 #else
     using M = Simd<double>::M;
-    M ni;
-    for (int l = 0; l < 8; ++l) ni[l] = int64_t(n[l]);
+    const M ni = __builtin_convertvector(n, M);
     return p * (V)((ni + 1023) << 52);
 #endif
 }
