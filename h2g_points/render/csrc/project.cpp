@@ -302,6 +302,8 @@ void check_splats(int64_t n, int channels, const T* means, const T* quats, const
     // x - x == 0 exactly when x is finite (NaN and inf give NaN); written to vectorise
     auto nonfinite = [](const T* a, int64_t m) {
         int64_t bad = 0;
+        // the [N, C] values are the big one: two cores read it about twice as fast as one
+#pragma omp parallel for schedule(static) reduction(+ : bad) if (m > (1 << 18))
         for (int64_t i = 0; i < m; ++i) bad += !(a[i] - a[i] == T(0));
         return bad;
     };
