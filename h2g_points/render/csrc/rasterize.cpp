@@ -564,9 +564,9 @@ inline void add_wdc(int nev, const typename Simd<T>::V* __restrict ew, const int
 constexpr int GEO = 8;   // per-splat gradient slots: mean2d x, y, conic a, b, c, opacity, depth
 constexpr int TGEO = 7;  // per-tile lane-vector accumulators reduced into the GEO slots
 
-// Per SIMD group, in four passes over the group's events (splats of its row list up to the last
+// Per SIMD group, in four passes over the group's events (splats of its block list up to the last
 // contributor): (1) recompute the forward front to back with composite_step (exact T, no division),
-// storing alpha, T in front, exp(-sigma); (2) g = <v_color, values_j> for every event, register-blocked;
+// storing alpha and T in front; (2) g = <v_color, values_j> for every event, register-blocked;
 // (3) back to front: the alpha cotangent from suffix recurrences, and the geometric gradients as lane
 // vectors per tile entry (reduced once per tile); (4) v_values_j += sum over pixels of w v_color,
 // register-blocked (for C <= 8 this is folded into (3) as lane vectors).
