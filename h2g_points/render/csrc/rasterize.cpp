@@ -136,6 +136,28 @@ void pack_all(const RasterIn<T>& in, Packed<T>* __restrict out) {
     }
 }
 
+// The indices i < n with (masks[i] & sel) != 0, in ascending order, written to out; returns their count.
+// `masks` must be readable and `out` writable 15 entries past n (AVX-512: 16 at a time, compressed).
+inline int select_indices(const int32_t* __restrict masks, int64_t n, uint32_t sel, int32_t* __restrict out) {
+    int c = 0;
+#if defined(__AVX512F__)
+    const __m512i iota = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+    const __m512i vsel = _mm512_set1_epi32(int32_t(sel));
+    for (int64_t i0 = 0; i0 < n; i0 += 16) {
+        __mmask16 k = _mm512_test_epi32_mask(_mm512_loadu_si512(masks + i0), vsel);
+        if (n - i0 < 16) k = __mmask16(k & ((1u << (n - i0)) - 1));
+        _mm512_storeu_si512(out + c, _mm512_maskz_compress_epi32(k, _mm512_add_epi32(iota, _mm512_set1_epi32(int32_t(i0)))));
+        c += __builtin_popcount(k);
+    }
+#else
+    for (int64_t i = 0; i < n; ++i) {  // branch-free: every index is written, the count moves on a hit
+        out[c] = int32_t(i);
+        c += (uint32_t(masks[i]) & sel) != 0;
+    }
+#endif
+    return c;
+}
+
 // A tile's splats in depth order, and for each of its pixel blocks the list of those that can reach it
 // (the splat's row and column ranges meet the block's).
 template <typename T>
@@ -180,22 +202,12 @@ struct TileLists {
             }
         }
 #if defined(__AVX512F__)
-        // block by block: compress the indices of the splats whose mask has the block's bit, 16 at a time
+        // block by block: the splats whose mask has the block's bit
         blk_idx.resize(size_t(m) * NB + 16);  // an upper bound; + 16: the vector stores write past the end
-        int32_t* __restrict o = blk_idx.data();
-        const __m512i iota = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-        for (int r = 0; r < NB; ++r) {
-            blk_off[r] = int(o - blk_idx.data());
-            const __m512i bit = _mm512_set1_epi32(int32_t(1u << r));
-            for (int64_t j0 = 0; j0 < mp; j0 += 16) {
-                const __mmask16 k = _mm512_test_epi32_mask(_mm512_loadu_si512(bmask.data() + j0), bit);
-                const __m512i jv = _mm512_add_epi32(iota, _mm512_set1_epi32(int32_t(j0)));
-                _mm512_storeu_si512(o, _mm512_maskz_compress_epi32(k, jv));
-                o += __builtin_popcount(k);
-            }
-        }
-        blk_off[NB] = int(o - blk_idx.data());
-#else
+        blk_off[0] = 0;
+        for (int r = 0; r < NB; ++r)
+            blk_off[r + 1] = blk_off[r] + select_indices(bmask.data(), m, 1u << r, blk_idx.data() + blk_off[r]);
+#else  // without compress: count per block, then place each splat in its blocks
         int cnt[NB] = {0};
         for (int64_t j = 0; j < m; ++j)
             for (uint32_t bits = uint32_t(bmask[j]); bits; bits &= bits - 1) ++cnt[__builtin_ctz(bits)];
@@ -460,31 +472,8 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
                     }
                     const int nx = std::min(BW, W - x0);  // valid lanes per block row
                     if (deferred) {  // per block row (4 lanes), the events in which some of its lanes take part
-                        for (int q = 0; q < NBLK; ++q) {
-                            int32_t* o = blk.data() + q * blk_stride;
-                            const uint32_t sel = 15u << (4 * q);
-#if defined(__AVX512F__)
-                            const __m512i iota = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-                            int n = 0;
-                            for (int e0 = 0; e0 < nev; e0 += 16) {
-                                const __mmask16 k = _mm512_test_epi32_mask(
-                                    _mm512_loadu_si512(ev_bits.data() + e0), _mm512_set1_epi32(int32_t(sel)));
-                                const __mmask16 in_range = nev - e0 >= 16 ? __mmask16(0xffff) : __mmask16((1u << (nev - e0)) - 1);
-                                const __mmask16 kk2 = _mm512_kand(k, in_range);
-                                _mm512_storeu_si512(o + n, _mm512_maskz_compress_epi32(
-                                                               kk2, _mm512_add_epi32(iota, _mm512_set1_epi32(e0))));
-                                n += __builtin_popcount(kk2);
-                            }
-                            bcnt[q] = n;
-#else
-                            int n = 0;
-                            for (int e = 0; e < nev; ++e) {
-                                o[n] = e;
-                                n += (uint32_t(ev_bits[e]) & sel) != 0;
-                            }
-                            bcnt[q] = n;
-#endif
-                        }
+                        for (int q = 0; q < NBLK; ++q)
+                            bcnt[q] = select_indices(ev_bits.data(), nev, 15u << (4 * q), blk.data() + q * blk_stride);
                         for (int q = 0; q < BH && y0 + q < H; ++q) {
                             const int64_t pixq = int64_t(y0 + q) * W + x0;
                             T* outs[4];

@@ -136,57 +136,6 @@ inline void vstore(T* p, const typename Simd<T>::V& v) {
     std::memcpy(p, &v, sizeof(v));
 }
 
-// exp(x) for x in [-8, 0.5] (callers clamp): Cody-Waite reduction, then a polynomial; about 1.5 ulp
-// in float (the Cephes expf polynomial) and 1e-16 relative in double (Taylor to degree 13).
-inline Simd<float>::V vexp(Simd<float>::V x) {
-    using V = Simd<float>::V;
-    using M = Simd<float>::M;
-    const float magic = 12582912.0f;  // 1.5 * 2^23: adding it rounds to an integer
-    const V t = x * 1.44269504088896341f + magic;
-    const V n = t - magic;
-    const V r = x - n * 0.693359375f - n * -2.12194440e-4f;
-    V p = r * 1.9875691500e-4f + 1.3981999507e-3f;
-    p = p * r + 8.3334519073e-3f;
-    p = p * r + 4.1665795894e-2f;
-    p = p * r + 1.6666665459e-1f;
-    p = p * r + 5.0000001201e-1f;
-    const V y = p * r * r + r + 1.0f;
-    const V mg = t * 0.0f + magic;
-    const M e = ((M)t - (M)mg + 127) << 23;
-    return y * (V)e;
-}
-
-inline Simd<double>::V vexp(Simd<double>::V x) {
-    using V = Simd<double>::V;
-    using M = Simd<double>::M;
-    const double magic = 6755399441055744.0;  // 1.5 * 2^52
-    const V t = x * 1.4426950408889634074 + magic;
-    const V n = t - magic;
-    const V r = x - n * 6.93145751953125e-1 - n * 1.42860682030941723212e-6;
-    V p = r * (1.0 / 6227020800.0) + (1.0 / 479001600.0);
-    p = p * r + (1.0 / 39916800.0);
-    p = p * r + (1.0 / 3628800.0);
-    p = p * r + (1.0 / 362880.0);
-    p = p * r + (1.0 / 40320.0);
-    p = p * r + (1.0 / 5040.0);
-    p = p * r + (1.0 / 720.0);
-    p = p * r + (1.0 / 120.0);
-    p = p * r + (1.0 / 24.0);
-    p = p * r + (1.0 / 6.0);
-    p = p * r + 0.5;
-    const V y = p * r * r + r + 1.0;
-    const V mg = t * 0.0 + magic;
-    const M e = ((M)t - (M)mg + 1023) << 52;
-    return y * (V)e;
-}
-
-template <typename T>
-inline typename Simd<T>::V lane_offsets() {
-    typename Simd<T>::V v;
-    for (int l = 0; l < Simd<T>::L; ++l) v[l] = T(l);
-    return v;
-}
-
 // lanes as a block `width` wide: the column (axis 0: l % width) or row (axis 1: l / width) of each lane
 template <typename T>
 inline typename Simd<T>::V lane_offsets(int width, int axis) {
@@ -304,8 +253,6 @@ inline bool kall(K a) { return all(a); }
 template <typename K>
 inline uint32_t kbits(K a) { return bitmask(a); }
 #endif
-template <typename V>
-inline V vmin(V a, V b) { return a < b ? a : b; }
 
 // 2^x for x <= 0.5 (any finite x; results below 2^-100 come out as 0 or tiny): rounding to the
 // nearest integer n, then a polynomial in r = x - n in [-0.5, 0.5] fitted to 2^r in relative error
