@@ -43,8 +43,8 @@ colour: {iterations: 3000, image_scale: 0.5, ssim_weight: 0.2, lr_means: 0.00016
   eval_every: 0}
 grouping: {feature_dim: 256, curvature: 1.0, iterations: 20000, rays_per_iter: 8192, lr: 0.001, lr_final: 0.0001,
   splat_lr_scale: 10.0, warmup: 1000, weight_decay: 1.0e-06, grad_clip: 1.0, top_k: 8, min_alpha: 0.5,
-  head: linear, splat_dim: 32, pool_per_view: 65536, init_std: 0.01, variant: hyperbolic, euclidean_temperature: 0.1,
-  checkpoint_every: 2000}
+  contributors: mean, head: linear, splat_dim: 32, pool_per_view: 65536, init_std: 0.01, variant: hyperbolic,
+  euclidean_temperature: 0.1, checkpoint_every: 2000}
 loss: {hierarchy_weight: 0.5, leaf_weight: 1.0, root_weight: 2.0, compact_weight: 1.0, lca_weight: 0.05,
   norm_weight: 0.1, tau_leaf: 0.22, tau_root: 0.2, tau_lca: 0.5, compact_margin: 0.25, max_norm: 4.0,
   root_centroid: prototypes, lca_triplets: 1024, euclidean_margin: 0.25, use_leaf: true, use_root: true,
@@ -52,7 +52,7 @@ loss: {hierarchy_weight: 0.5, leaf_weight: 1.0, root_weight: 2.0, compact_weight
 export:
   levels: 3
   level_names: [coarse, medium, fine]
-  level_rule: eps
+  level_rule: supervision
   level_eps: []
   eps_coarse: [4.0, 3.0, 2.0, 1.5, 1.0, 0.75]
   eps_schedule: [0.5, 0.45, 0.4, 0.35, 0.3, 0.25, 0.2, 0.175, 0.15, 0.125, 0.1, 0.09, 0.08, 0.07, 0.06,
@@ -64,6 +64,10 @@ export:
   max_nodes: 10000
   max_cluster_points: 20000
   pca_dim: 32
+  tree: linkage
+  superpoints: 1500
+  features: lifted
+  min_weight: 1.0
   render_top_k: 8
   render_min_alpha: 0.5
   overlay_opacity: 0.5

@@ -46,9 +46,13 @@ class ExportConfig:
     """Number of named levels cut through the group tree (level_0 coarsest)."""
     level_names: list[str] = field(default_factory=lambda: list(DEFAULT_LEVEL_NAMES))
     """Names of the levels; when their count differs from 'levels': coarse, medium_1.., fine."""
-    level_rule: str = "eps"
-    """How levels cut the tree: 'eps' (by the epsilon that made each node, in bands separated by the
-    largest jumps in scale between the epsilons at which the tree split) or 'depth' (level k = depth k+1)."""
+    level_rule: str = "supervision"
+    """How levels cut the tree: 'supervision' (level k is the cut whose groups best match the nodes at
+    relative depth k/(L-1) of the training views' 2D forests, seen through the splats:
+    :mod:`h2g_points.export.levels`), 'eps' (by the epsilon or height that made each node, in bands
+    separated by the largest jumps in scale) or 'depth' (level k = depth k+1). Without the
+    supervision pairs in features.npz (features trained before they were written), 'supervision'
+    falls back to 'eps' and says so."""
     level_eps: list[float] = field(default_factory=list)
     """Rule 'eps': the lowest epsilon of each level's band, one per level, coarse to fine ([]: automatic)."""
     eps_coarse: list[float] = field(default_factory=lambda: list(EPS_COARSE))
@@ -71,6 +75,19 @@ class ExportConfig:
     cluster of their nearest clustered splat."""
     pca_dim: int = 32
     """Per node, project the features on their top principal axes before HDBSCAN (0: no PCA)."""
+    tree: str = "linkage"
+    """How the tree of groups is grown: 'linkage' (average linkage over superpoints, condensed:
+    :mod:`h2g_points.export.linkage`) or 'hdbscan' (the recursive HDBSCAN epsilon sweep of the
+    paper's group-recall protocol: :mod:`h2g_points.export.hierarchy`)."""
+    superpoints: int = 1500
+    """Tree 'linkage': at most this many k-means superpoints are merged by the linkage."""
+    features: str = "lifted"
+    """Which per-splat features are clustered: 'lifted' (read back from the supervised rays each
+    splat renders: :mod:`h2g_points.train.lift`) or 'table' (the splat's own trained vector)."""
+    min_weight: float = 1.0
+    """Splats whose supervised weight (rays' worth of top-K weight over the training views) is below
+    this are not clustered; they take the labels of their nearest clustered neighbours in 3D, marked
+    as propagated (:mod:`h2g_points.export.propagate`). 0 clusters every splat."""
     render_top_k: int = 8
     """render-levels: contributors per pixel whose weights vote for its label."""
     render_min_alpha: float = 0.5
@@ -93,10 +110,20 @@ class ExportConfig:
             raise InputError(
                 f"config keys 'export.eps_coarse' + 'export.eps_schedule': expected coarse to fine (non-increasing), got {sweep}"
             )
-        if self.level_rule not in ("eps", "depth"):
+        if self.level_rule not in ("supervision", "eps", "depth"):
             raise InputError(
-                f"config key 'export.level_rule': expected 'eps' or 'depth', got {self.level_rule!r}"
+                f"config key 'export.level_rule': expected 'supervision', 'eps' or 'depth', got {self.level_rule!r}"
             )
+        if self.tree not in ("linkage", "hdbscan"):
+            raise InputError(f"config key 'export.tree': expected 'linkage' or 'hdbscan', got {self.tree!r}")
+        if self.features not in ("lifted", "table"):
+            raise InputError(
+                f"config key 'export.features': expected 'lifted' or 'table', got {self.features!r}"
+            )
+        if self.superpoints < 2:
+            raise InputError(f"config key 'export.superpoints': expected >= 2, got {self.superpoints}")
+        if not self.min_weight >= 0:
+            raise InputError(f"config key 'export.min_weight': expected >= 0, got {self.min_weight}")
         if self.level_eps:
             if len(self.level_eps) != self.levels:
                 raise InputError(

@@ -82,6 +82,14 @@ class GroupTree:
     def max_depth(self) -> int:
         return int(self.depth.max()) if self.num_nodes else 0
 
+    def recount(self) -> None:
+        """Set ``size`` from ``leaf``: the splats whose branch passes through each node."""
+        counts = np.bincount(self.leaf[self.leaf >= 0], minlength=self.num_nodes).astype(np.int64)
+        for node in np.argsort(self.depth, kind="stable")[::-1]:
+            if self.parent[node] >= 0:
+                counts[self.parent[node]] += counts[node]
+        self.size = counts
+
     def ancestor_table(self) -> np.ndarray:
         """int32 [M, max_depth + 1]: the ancestor of every node at every depth (itself below its depth)."""
         m, dmax = self.num_nodes, self.max_depth

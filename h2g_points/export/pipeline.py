@@ -29,9 +29,13 @@ import numpy as np
 
 from h2g_points.errors import InputError
 from h2g_points.export.hierarchy import GroupTree, build_hierarchy, first_levels
+from h2g_points.export.levels import labels_from_cuts, level_scores, supervision_cuts
+from h2g_points.export.linkage import linkage_tree
 from h2g_points.export.palette import group_colors
 from h2g_points.export.ply import write_points_ply
+from h2g_points.export.propagate import propagate_groups
 from h2g_points.layout import OutDir, WorkDir
+from h2g_points.utils.log import note
 
 LEVEL_RULES = {
     "eps": (
@@ -44,6 +48,11 @@ LEVEL_RULES = {
         "a splat whose branch of the tree ends above depth k+1 keeps its deepest node at level k"
     ),
 }
+LEVEL_RULES["supervision"] = (
+    "supervision: level k of L is the cut of the tree (nested in level k-1's) whose groups best match, "
+    "seen through the splats in every training view, the nodes at relative depth k/(L-1) of the views' "
+    "2D supervision forests (level 0: their roots, level L-1: their leaves); h2g_points.export.levels"
+)
 LABEL_MAP_RULE = "render label maps (uint16 PNG): value = node id + 1, 0 = none"
 
 
@@ -52,6 +61,10 @@ class Features:
     tangent: np.ndarray  # float32 [N, D]
     curvature: float
     variant: str
+    lifted: np.ndarray | None = None  # float32 [N, D], features read back from the supervised rays
+    weight: np.ndarray | None = None  # float32 [N], supervised weight (rays' worth)
+    pairs: dict | None = None  # (view, splat, leaf, weight) of the supervision seen through the splats
+    pair_views: list[str] | None = None
 
 
 @dataclass
@@ -76,6 +89,13 @@ def load_features(path: str | os.PathLike, n: int | None = None) -> Features:
             tangent = np.asarray(data["tangent"])
             curvature = float(data["curvature"]) if "curvature" in data.files else 1.0
             variant = str(data["variant"]) if "variant" in data.files else "hyperbolic"
+            lifted = weight = pairs = pair_views = None
+            if "lifted" in data.files and "supervised_weight" in data.files:
+                lifted = np.asarray(data["lifted"], np.float32)
+                weight = np.asarray(data["supervised_weight"], np.float32)
+            if "pair_view" in data.files:
+                pairs = {k: np.asarray(data[f"pair_{k}"]) for k in ("view", "splat", "leaf", "weight")}
+                pair_views = [str(v) for v in data["pair_views"]]
     except InputError:
         raise
     except Exception as exc:  # a damaged or non-npz file
@@ -86,7 +106,27 @@ def load_features(path: str | os.PathLike, n: int | None = None) -> Features:
         )
     if n is not None and tangent.shape[0] != n:
         raise InputError(f"{path}: 'tangent' has {tangent.shape[0]} rows, expected one per splat ({n})")
-    return Features(tangent=tangent.astype(np.float32, copy=False), curvature=curvature, variant=variant)
+    for name, arr, shape in (
+        ("lifted", lifted, tangent.shape),
+        ("supervised_weight", weight, tangent.shape[:1]),
+    ):
+        if arr is not None and arr.shape != shape:
+            raise InputError(f"{path}: '{name}' has shape {list(arr.shape)}, expected {list(shape)}")
+    if pairs is not None and (
+        len({a.shape for a in pairs.values()}) != 1
+        or (pairs["splat"].size and (pairs["splat"].min() < 0 or pairs["splat"].max() >= tangent.shape[0]))
+        or (pairs["view"].size and pairs["view"].max() >= len(pair_views))
+    ):
+        raise InputError(f"{path}: the 'pair_*' arrays do not agree with each other or with 'tangent'")
+    return Features(
+        tangent=tangent.astype(np.float32, copy=False),
+        curvature=curvature,
+        variant=variant,
+        lifted=lifted,
+        weight=weight,
+        pairs=pairs,
+        pair_views=pair_views,
+    )
 
 
 def hierarchy_document(
@@ -137,6 +177,22 @@ def hierarchy_document(
     }
 
 
+def _forests(work: WorkDir, stems: list[str] | None) -> dict | None:
+    """view index -> (parents, n_leaves) of the supervision files the pairs were recorded from."""
+    from h2g_points.supervision import load_supervision
+
+    if not stems:
+        return None
+    out = {}
+    for i, stem in enumerate(stems):
+        path = work.supervision_file(stem)
+        if not path.exists():
+            return None
+        sup = load_supervision(path)
+        out[i] = (np.asarray(sup.parents, np.int64), int(sup.n_leaves))
+    return out
+
+
 def _colors_uint8(colors: np.ndarray) -> np.ndarray:
     return np.round(np.clip(colors, 0.0, 1.0) * 255.0).astype(np.uint8)
 
@@ -162,41 +218,88 @@ def export_work(work: str | os.PathLike, out: str | os.PathLike, cfg=None) -> Ex
     means = splats.means.numpy().astype(np.float32)
     colors = splats.colors.numpy()
     exported = np.isfinite(means).all(axis=1) & np.isfinite(colors).all(axis=1)
-    clustered = exported & np.isfinite(feats.tangent).all(axis=1)
     if not exported.any():
         raise InputError(f"{w.splats_file}: no splat has a finite position and colour")
+    tangent = feats.tangent
+    if ecfg.features == "lifted":
+        if feats.lifted is not None:
+            tangent = feats.lifted
+        else:
+            note(
+                f"export: {w.features_file} has no lifted features (trained by an older version): "
+                "clustering the per-splat table instead; retrain the grouping stage for lifted features"
+            )
+    finite = exported & np.isfinite(tangent).all(axis=1)
+    weight = feats.weight if feats.weight is not None else np.full(n, np.inf, np.float32)
+    clustered = finite & (weight >= ecfg.min_weight)
+    if not clustered.any():
+        raise InputError(
+            f"{w.features_file}: no splat has a supervised weight >= export.min_weight = {ecfg.min_weight}"
+        )
     t1 = time.perf_counter()
 
-    tree = build_hierarchy(feats.tangent, ecfg, valid=clustered, seed=cfg.seed)
+    if ecfg.tree == "linkage":
+        tree = linkage_tree(tangent, ecfg, valid=clustered, seed=cfg.seed)
+    else:
+        tree = build_hierarchy(tangent, ecfg, valid=clustered, seed=cfg.seed)
     names = ecfg.names
-    labels = tree.level_labels(ecfg.levels, ecfg.level_rule, ecfg.level_eps)
-    bands = tree.level_bands(ecfg.levels, ecfg.level_eps) if ecfg.level_rule == "eps" else None
+    rule = ecfg.level_rule
+    cuts = None
+    if rule == "supervision":
+        forests = _forests(w, feats.pair_views) if feats.pairs is not None else None
+        if forests:
+            scores = level_scores(tree, feats.pairs, forests, ecfg.levels)
+            cuts = supervision_cuts(tree, scores)
+        else:
+            note(
+                f"export: {w.features_file} holds no supervision pairs (or WORK/supervision is gone): "
+                "named levels by the rule 'eps' instead of 'supervision'"
+            )
+            rule = "eps"
+    leaf, propagated = propagate_groups(means, tree.leaf, exported & ~clustered)
+    tree.leaf = leaf
+    tree.recount()
+    if cuts is not None:
+        labels = labels_from_cuts(tree, cuts)
+    else:
+        labels = tree.level_labels(ecfg.levels, rule, ecfg.level_eps)
+    bands = tree.level_bands(ecfg.levels, ecfg.level_eps) if rule == "eps" else None
     t2 = time.perf_counter()
 
     xyz = means[exported]
     rgb = _colors_uint8(colors[exported])
     lab = labels[exported]
     index = np.flatnonzero(exported).astype(np.int32)
-    comments = [f"h2g_points export; levels {', '.join(names)} (level_0 coarsest); -1 = unassigned"]
+    extra = {
+        "supervised_weight": np.where(np.isfinite(weight), weight, -1.0).astype(np.float32)[exported],
+        "propagated": propagated[exported].astype(np.uint8),
+    }
+    comments = [
+        f"h2g_points export; levels {', '.join(names)} (level_0 coarsest); -1 = unassigned; "
+        "propagated = 1: labels taken from clustered neighbours (no supervised ray saw the splat)"
+    ]
     props = {f"level_{k}": lab[:, k].astype(np.int32) for k in range(ecfg.levels)}
     props["splat_index"] = index
+    props.update(extra)
     write_points_ply(o.points_levels, xyz, rgb, props, comments=comments)
     for k in range(ecfg.levels):
         write_points_ply(
             o.level_ply(k),
             xyz,
             group_colors(lab[:, k]),
-            {f"level_{k}": lab[:, k].astype(np.int32), "splat_index": index},
+            {f"level_{k}": lab[:, k].astype(np.int32), "splat_index": index, **extra},
             comments=[f"h2g_points export; level {k} ({names[k]}) coloured by group; -1 = unassigned"],
         )
     atomic_savez(
         o.features,
-        tangent=feats.tangent,
+        tangent=tangent,
         labels=labels,
         leaf=tree.leaf,
         xyz=np.where(exported[:, None], means, np.float32(np.nan)).astype(np.float32),
         exported=exported,
         clustered=clustered,
+        propagated=propagated,
+        supervised_weight=weight.astype(np.float32),
         curvature=np.float32(feats.curvature),
         variant=np.array(feats.variant),
         level_names=np.array(names),
@@ -207,11 +310,14 @@ def export_work(work: str | os.PathLike, out: str | os.PathLike, cfg=None) -> Ex
         tree,
         labels,
         names,
-        ecfg.level_rule,
+        rule,
         bands,
         num_splats=n,
         num_exported=int(exported.sum()),
         num_clustered=int(clustered.sum()),
+        num_propagated=int(propagated.sum()),
+        tree_builder=ecfg.tree,
+        features=ecfg.features if feats.lifted is not None else "table",
         hdbscan_fits=tree.n_hdbscan,
         settings=to_dict(ecfg),
         seed=cfg.seed,

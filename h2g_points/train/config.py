@@ -69,6 +69,10 @@ class GroupingConfig:
     """Contributors per ray (the paper's high-weight sample set; 4 and 16 measured no better)."""
     min_alpha: float = 0.5
     """Rays are sampled among labelled pixels whose rendered alpha is at least this."""
+    contributors: str = "mean"
+    """How a training ray's feature is formed from its top-K splats: 'mean' (the paper's weighted sum
+    of the K vectors) or 'sample' (one of the K drawn with probability equal to its weight, so that
+    every splat's own vector must carry its ray's label)."""
     head: str = "linear"
     """Projection head G: 'none', 'linear' or 'mlp'. 'linear' with ``splat_dim`` 32: as good as free
     256-d vectors (and as 'mlp') on the synthetic scene, and the loss then runs on an isometric
@@ -93,6 +97,10 @@ class GroupingConfig:
         if self.head not in ("none", "linear", "mlp"):
             raise InputError(
                 f"config key 'grouping.head': expected 'none', 'linear' or 'mlp', got {self.head!r}"
+            )
+        if self.contributors not in ("mean", "sample"):
+            raise InputError(
+                f"config key 'grouping.contributors': expected 'mean' or 'sample', got {self.contributors!r}"
             )
         if self.variant not in ("hyperbolic", "euclidean"):
             raise InputError(

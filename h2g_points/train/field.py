@@ -174,8 +174,10 @@ class GroupingField(nn.Module):
             "variant": self.variant,
         }
 
-    def save_features(self, path: str | os.PathLike) -> Path:
-        """``features.npz``: ``tangent`` [N,D], ``u`` [N,d], ``curvature``, ``variant``, head weights."""
+    def save_features(self, path: str | os.PathLike, lifted=None) -> Path:
+        """``features.npz``: ``tangent`` [N,D], ``u`` [N,d], ``curvature``, ``variant``, head weights;
+        with ``lifted`` (:class:`~h2g_points.train.lift.LiftedFeatures`) also ``lifted`` [N,D] and
+        ``supervised_weight`` [N]."""
         from h2g_points.utils.io import atomic_savez
 
         arrays = {
@@ -189,6 +191,14 @@ class GroupingField(nn.Module):
         if self.head is not None:
             for k, v in self.head.state_dict().items():
                 arrays[f"head.{k}"] = v.detach().numpy()
+        if lifted is not None:
+            arrays["lifted"] = lifted.tangent
+            arrays["supervised_weight"] = lifted.weight
+            arrays["pair_views"] = np.array(lifted.views, dtype=np.str_)
+            arrays["pair_view"] = lifted.pair_view
+            arrays["pair_splat"] = lifted.pair_splat
+            arrays["pair_leaf"] = lifted.pair_leaf
+            arrays["pair_weight"] = lifted.pair_weight
         return atomic_savez(path, **arrays)
 
     @staticmethod

@@ -208,6 +208,9 @@ class GroupingTrainer:
             pool.labels.numel(), (min(g.rays_per_iter, pool.labels.numel()),), generator=self.generator
         )
         ids, w, labels = (t.index_select(0, idx) for t in (pool.ids, pool.weights, pool.labels))
+        if g.contributors == "sample":  # one contributor per ray, drawn by its weight
+            pick = torch.multinomial(w, 1, generator=self.generator)
+            ids, w = ids.gather(1, pick), torch.ones_like(pick, dtype=w.dtype)
 
         rows, local = self._touched_rows(ids)
         field = self.field
@@ -285,5 +288,8 @@ def train_grouping(
         )
     trainer.train(stop_at=stop_at)
     if trainer.iteration >= cfg.grouping.iterations:
-        trainer.field.save_features(work.features_file)
+        from h2g_points.train.lift import lift_to_splats
+
+        lifted = lift_to_splats(trainer.field, splats, scene, work, cfg)
+        trainer.field.save_features(work.features_file, lifted=lifted)
     return trainer

@@ -1,0 +1,227 @@
+"""The tree of groups by average linkage over superpoints (``export.tree: linkage``, the default).
+
+    tree = linkage_tree(tangent, cfg.export, valid=supervised, seed=0)   # a GroupTree
+
+1. Features are reduced to their top ``pca_dim`` principal axes (as the HDBSCAN tree does).
+2. Superpoints: with more than ``superpoints`` splats, k-means (k-means++ seeding on a seeded subset
+   of ``max_cluster_points`` splats, Lloyd iterations there, then every splat to its nearest centre)
+   groups the splats into at most ``superpoints`` tight clusters; below that every splat is its own.
+3. Average linkage (UPGMA: the distance of two clusters is the mean distance of their members; here
+   the members are superpoint centres, each counted with its splat count) merges the superpoints into
+   a binary dendrogram whose merge heights grow towards the root.
+4. Condensing, as HDBSCAN condenses its single-linkage tree: walking down from the root, a merge
+   whose two sides each hold at least ``min_cluster_size`` splats is a split of the node into two
+   children made at that height (the node's ``eps``); a side smaller than that stays in the node
+   without a child of its own (its splats' deepest node is the node), and the walk goes on down the
+   larger side as the same node.
+
+Every region the features separate at some scale is thus a node, and nodes nest. Named levels cut
+the tree by the height of the split that made each node (:meth:`GroupTree.level_labels`, rule
+``'eps'``, with the heights in place of the HDBSCAN epsilons); ``docs/export.md`` describes the rule
+that picks the cut heights. The recursive HDBSCAN sweep of :mod:`h2g_points.export.hierarchy` is
+``export.tree: hdbscan``; ``docs/METHOD.md`` has both measured.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from h2g_points.errors import InputError
+from h2g_points.export.config import ExportConfig
+from h2g_points.export.hierarchy import GroupTree, _reduce
+
+
+def kmeans(x: np.ndarray, k: int, *, seed: int = 0, sample: int = 20000, iterations: int = 20) -> np.ndarray:
+    """int64 [n]: the nearest of ``k`` k-means centres for every row of ``x`` [n, d] (float64).
+
+    k-means++ seeding and Lloyd iterations on a seeded subset of ``sample`` rows, then one assignment
+    of all rows. Empty clusters are dropped (labels are compacted to 0..k'-1)."""
+    from scipy.spatial import cKDTree
+
+    n = x.shape[0]
+    rng = np.random.default_rng(seed)
+    xs = x[np.sort(rng.choice(n, sample, replace=False))] if n > sample else x
+    k = min(k, xs.shape[0])
+    # k-means++ seeding
+    centres = np.empty((k, x.shape[1]))
+    centres[0] = xs[rng.integers(xs.shape[0])]
+    d2 = ((xs - centres[0]) ** 2).sum(1)
+    for i in range(1, k):
+        total = d2.sum()
+        j = rng.choice(xs.shape[0], p=d2 / total) if total > 0 else rng.integers(xs.shape[0])
+        centres[i] = xs[j]
+        d2 = np.minimum(d2, ((xs - centres[i]) ** 2).sum(1))
+    sq = (xs * xs).sum(1)
+    for _ in range(iterations):
+        dist = sq[:, None] - 2.0 * xs @ centres.T + (centres * centres).sum(1)[None, :]
+        lab = dist.argmin(1)
+        counts = np.bincount(lab, minlength=k)
+        sums = np.zeros_like(centres)
+        np.add.at(sums, lab, xs)
+        moved = counts > 0
+        new = centres.copy()
+        new[moved] = sums[moved] / counts[moved, None]
+        if np.allclose(new, centres):
+            break
+        centres = new
+    _, labels = cKDTree(centres).query(x, k=1)
+    used, labels = np.unique(labels, return_inverse=True)
+    return labels.astype(np.int64)
+
+
+def _weighted_average_linkage(c: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """scipy-style linkage matrix [m-1, 4] of UPGMA over points ``c`` [m, d] with weights ``w`` [m]:
+    the distance of two clusters is the weight-averaged distance of their points."""
+    from scipy.cluster.hierarchy import linkage
+    from scipy.spatial.distance import pdist, squareform
+
+    m = c.shape[0]
+    if np.all(w == w[0]):
+        return linkage(c, method="average")
+    # weighted UPGMA on the full matrix (m is at most a few thousand superpoints)
+    dist = squareform(pdist(c))
+    size = w.astype(np.float64).copy()
+    active = np.ones(m, bool)
+    ids = np.arange(m)
+    count = np.ones(m, np.int64)
+    np.fill_diagonal(dist, np.inf)
+    out = np.empty((m - 1, 4))
+    for step in range(m - 1):
+        flat = int(np.argmin(dist))
+        i, j = divmod(flat, m)
+        if i > j:
+            i, j = j, i
+        h = dist[i, j]
+        out[step] = (ids[i], ids[j], h, count[i] + count[j])
+        # Lance-Williams update for UPGMA with weights
+        row = (size[i] * dist[i] + size[j] * dist[j]) / (size[i] + size[j])
+        dist[i, :] = row
+        dist[:, i] = row
+        dist[i, i] = np.inf
+        dist[j, :] = np.inf
+        dist[:, j] = np.inf
+        size[i] += size[j]
+        count[i] += count[j]
+        active[j] = False
+        ids[i] = m + step
+    return out
+
+
+def linkage_tree(
+    tangent: np.ndarray,
+    cfg: ExportConfig | None = None,
+    *,
+    valid: np.ndarray | None = None,
+    seed: int = 0,
+) -> GroupTree:
+    """The condensed average-linkage tree of groups over ``tangent`` [N, D] (see the module docstring).
+
+    Rows with a non-finite value or ``valid`` False are left out (``leaf`` -1). Deterministic for a
+    given ``seed``."""
+    cfg = cfg or ExportConfig()
+    x = np.asarray(tangent)
+    if x.ndim != 2 or x.shape[0] == 0 or x.shape[1] == 0:
+        raise InputError(f"tangent features: expected a non-empty [N, D] array, got shape {list(x.shape)}")
+    n = x.shape[0]
+    ok = np.isfinite(x).all(axis=1)
+    if valid is not None:
+        ok &= np.asarray(valid, bool)
+    members = np.flatnonzero(ok)
+    leaf = np.full(n, -1, np.int32)
+    leaf[members] = 0
+    mcs = cfg.min_cluster_size
+
+    def single(size: int) -> GroupTree:
+        return GroupTree(
+            parent=np.array([-1], np.int32),
+            depth=np.zeros(1, np.int32),
+            eps=np.array([np.inf]),
+            step=np.array([-1], np.int32),
+            size=np.array([size], np.int64),
+            leaf=leaf,
+            sweep=[],
+            children=[[]],
+        )
+
+    if members.size < 2 * mcs:
+        return single(members.size)
+    rng = np.random.default_rng(seed)
+    sample = np.sort(rng.choice(members.size, min(members.size, cfg.max_cluster_points), replace=False))
+    coords = _reduce(x, members, sample, cfg.pca_dim)
+    if members.size > cfg.superpoints:
+        sp = kmeans(coords, cfg.superpoints, seed=seed, sample=cfg.max_cluster_points)
+    else:
+        sp = np.arange(members.size)
+    m = int(sp.max()) + 1
+    weight = np.bincount(sp, minlength=m).astype(np.float64)
+    centres = np.zeros((m, coords.shape[1]))
+    np.add.at(centres, sp, coords)
+    centres /= weight[:, None]
+    if m < 2:
+        return single(members.size)
+    Z = _weighted_average_linkage(centres, weight)
+
+    # children of every dendrogram node; sizes in splats
+    total = 2 * m - 1
+    left = np.full(total, -1, np.int64)
+    right = np.full(total, -1, np.int64)
+    height = np.zeros(total)
+    size = np.zeros(total)
+    size[:m] = weight
+    for s, (a, b, h, _) in enumerate(Z):
+        node = m + s
+        left[node], right[node], height[node] = int(a), int(b), h
+        size[node] = size[int(a)] + size[int(b)]
+
+    # condense top-down: dendrogram node -> group node
+    parent, depth, eps, gsize = [-1], [0], [np.inf], [int(size[total - 1])]
+    sp_node = np.zeros(m, np.int64)  # the deepest group node of every superpoint
+    stack = [(total - 1, 0)]
+    while stack:
+        dnode, g = stack.pop()
+        while dnode >= m:
+            a, b = left[dnode], right[dnode]
+            if size[a] >= mcs and size[b] >= mcs:
+                for child in (a, b):
+                    parent.append(g)
+                    depth.append(depth[g] + 1)
+                    eps.append(float(height[dnode]))
+                    gsize.append(int(size[child]))
+                    stack.append((child, len(parent) - 1))
+                break
+            small, big = (a, b) if size[a] < size[b] else (b, a)
+            _assign(small, g, left, right, m, sp_node)
+            dnode = big
+        else:
+            sp_node[dnode] = g
+    leaf[members] = sp_node[sp].astype(np.int32)
+    parent_a = np.asarray(parent, np.int32)
+    heights = np.asarray(eps, np.float64)
+    sweep = sorted({h for h in heights.tolist() if np.isfinite(h)}, reverse=True)
+    step = np.array([-1 if not np.isfinite(h) else sweep.index(h) for h in heights], np.int32)
+    children: list[list[int]] = [[] for _ in range(parent_a.size)]
+    for c in range(1, parent_a.size):
+        children[parent_a[c]].append(c)
+    return GroupTree(
+        parent=parent_a,
+        depth=np.asarray(depth, np.int32),
+        eps=heights,
+        step=step,
+        size=np.asarray(gsize, np.int64),
+        leaf=leaf,
+        sweep=sweep,
+        n_hdbscan=0,
+        capped=False,
+        children=children,
+    )
+
+
+def _assign(dnode: int, g: int, left, right, m: int, sp_node: np.ndarray) -> None:
+    """Every superpoint under dendrogram node ``dnode`` gets group node ``g`` as its deepest node."""
+    stack = [dnode]
+    while stack:
+        d = stack.pop()
+        if d < m:
+            sp_node[d] = g
+        else:
+            stack += [left[d], right[d]]
