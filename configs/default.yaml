@@ -66,6 +66,7 @@ export:
   pca_dim: 32
   tree: linkage
   superpoints: 1500
+  min_persistence: 1.0
   features: lifted
   min_weight: 1.0
   render_top_k: 8

@@ -29,7 +29,9 @@ def ari(a: np.ndarray, b: np.ndarray) -> float:
 def planted(tmp_path_factory):
     root = tmp_path_factory.mktemp("planted")
     gt = planted_work(root / "work", n=3000, dim=16, scene_dir=root / "scene", seed=0)
-    result = export_work(root / "work", root / "out", Config())
+    # planted features carry no supervision pairs: levels by the rule 'eps', which reads scale
+    # levels from the split heights; persistence drops the chance splits of the planted blobs
+    result = export_work(root / "work", root / "out", load_config(None, ["export.min_persistence=1.5"]))
     return root, gt, result
 
 

@@ -81,6 +81,13 @@ class ExportConfig:
     paper's group-recall protocol: :mod:`h2g_points.export.hierarchy`)."""
     superpoints: int = 1500
     """Tree 'linkage': at most this many k-means superpoints are merged by the linkage."""
+    min_persistence: float = 1.0
+    """Tree 'linkage': a cluster is a group only when the height at which it merges into its parent
+    is at least this factor above its core height (:func:`h2g_points.export.linkage.condense`);
+    1 keeps every cluster of min_cluster_size splats. Above 1 it drops chance splits of one blob and
+    the steps of chains of merges at one scale: 1.5 recovers planted scale levels exactly, but on the
+    trained synthetic scenes it dropped real groups (best tree node 0.87 -> 0.75 oracle), so it is
+    off by default."""
     features: str = "lifted"
     """Which per-splat features are clustered: 'lifted' (read back from the supervised rays each
     splat renders: :mod:`h2g_points.train.lift`) or 'table' (the splat's own trained vector)."""
@@ -119,6 +126,10 @@ class ExportConfig:
         if self.features not in ("lifted", "table"):
             raise InputError(
                 f"config key 'export.features': expected 'lifted' or 'table', got {self.features!r}"
+            )
+        if not self.min_persistence >= 1.0:
+            raise InputError(
+                f"config key 'export.min_persistence': expected >= 1, got {self.min_persistence}"
             )
         if self.superpoints < 2:
             raise InputError(f"config key 'export.superpoints': expected >= 2, got {self.superpoints}")

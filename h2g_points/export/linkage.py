@@ -161,7 +161,36 @@ def linkage_tree(
         return single(members.size)
     Z = _weighted_average_linkage(centres, weight)
 
-    # children of every dendrogram node; sizes in splats
+    return condense(Z, weight, centres, sp, members, n, cfg.min_cluster_size, cfg.min_persistence)
+
+
+def condense(
+    Z: np.ndarray,
+    weight: np.ndarray,
+    centres: np.ndarray,
+    sp: np.ndarray,
+    members: np.ndarray,
+    n: int,
+    mcs: int,
+    ratio: float,
+) -> GroupTree:
+    """The group tree kept from a linkage matrix ``Z`` over ``m`` weighted points (superpoints).
+
+    1. As HDBSCAN condenses its single-linkage tree: walking down from the root, a merge whose two
+       sides each hold at least ``mcs`` splats splits the cluster into two children made at that
+       height (their ``eps``); a smaller side falls out into the cluster without a child of its own,
+       and the walk goes on down the larger side as the same cluster.
+    2. Persistence: a cluster made at height ``b`` has a core height ``s``: walking down its larger
+       side, the height of the merge below which less than half of its splats remain, or of its
+       next split if that comes first. It lives across ``[s, b]``; unless ``b >= ratio * s`` it is a
+       chance split of one blob (whose halves are as wide as the blob) or one step of a chain of
+       merges at one scale, and it is dropped: its children and splats join its parent, which then
+       has more than two children. The root is always kept.
+    3. The pieces that fell out of a cluster with children go, top-down, to the child whose centre
+       (mean of its superpoint centres, weighted by splats) is nearest, so that every cluster is
+       partitioned by its children and every splat's deepest group is a leaf of the tree.
+    """
+    m = weight.shape[0]
     total = 2 * m - 1
     left = np.full(total, -1, np.int64)
     right = np.full(total, -1, np.int64)
@@ -173,47 +202,105 @@ def linkage_tree(
         left[node], right[node], height[node] = int(a), int(b), h
         size[node] = size[int(a)] + size[int(b)]
 
-    # condense top-down: dendrogram node -> group node
-    parent, depth, eps, gsize = [-1], [0], [np.inf], [int(size[total - 1])]
-    sp_node = np.zeros(m, np.int64)  # the deepest group node of every superpoint
+    parent, birth, core = [-1], [np.inf], [0.0]
+    sp_node = np.zeros(m, np.int64)
     stack = [(total - 1, 0)]
     while stack:
         dnode, g = stack.pop()
+        half = 0.5 * size[dnode]
+        core_set = False
         while dnode >= m:
             a, b = left[dnode], right[dnode]
             if size[a] >= mcs and size[b] >= mcs:
+                if not core_set:
+                    core[g] = float(height[dnode])
                 for child in (a, b):
                     parent.append(g)
-                    depth.append(depth[g] + 1)
-                    eps.append(float(height[dnode]))
-                    gsize.append(int(size[child]))
+                    birth.append(float(height[dnode]))
+                    core.append(0.0)
                     stack.append((child, len(parent) - 1))
                 break
             small, big = (a, b) if size[a] < size[b] else (b, a)
+            if not core_set and size[big] < half:
+                core[g], core_set = float(height[dnode]), True
             _assign(small, g, left, right, m, sp_node)
             dnode = big
         else:
             sp_node[dnode] = g
-    leaf[members] = sp_node[sp].astype(np.int32)
-    parent_a = np.asarray(parent, np.int32)
-    heights = np.asarray(eps, np.float64)
+    par = np.asarray(parent, np.int64)
+    bth = np.asarray(birth)
+    keep = bth >= ratio * np.asarray(core)
+    keep[0] = True
+    up = np.zeros(par.size, np.int64)  # the kept node standing for every condensed node
+    kept_parent: list[int] = []
+    kept_eps: list[float] = []
+    for c in range(par.size):  # parents come before their children
+        if keep[c]:
+            up[c] = len(kept_parent)
+            kept_parent.append(-1 if c == 0 else int(up[par[c]]))
+            kept_eps.append(float(bth[c]))
+        else:
+            up[c] = up[par[c]]
+    parent_a = np.asarray(kept_parent, np.int32)
+    depth = np.zeros(parent_a.size, np.int32)
+    for g in range(1, parent_a.size):
+        depth[g] = depth[parent_a[g]] + 1
+    group = _push_down(up[sp_node], parent_a, weight, centres)
+    leaf = np.full(n, -1, np.int32)
+    leaf[members] = group[sp].astype(np.int32)
+    heights = np.asarray(kept_eps, np.float64)
     sweep = sorted({h for h in heights.tolist() if np.isfinite(h)}, reverse=True)
-    step = np.array([-1 if not np.isfinite(h) else sweep.index(h) for h in heights], np.int32)
+    pos = {h: i for i, h in enumerate(sweep)}
+    step = np.array([pos.get(h, -1) for h in heights.tolist()], np.int32)
     children: list[list[int]] = [[] for _ in range(parent_a.size)]
     for c in range(1, parent_a.size):
         children[parent_a[c]].append(c)
-    return GroupTree(
+    tree = GroupTree(
         parent=parent_a,
-        depth=np.asarray(depth, np.int32),
+        depth=depth,
         eps=heights,
         step=step,
-        size=np.asarray(gsize, np.int64),
+        size=np.zeros(parent_a.size, np.int64),
         leaf=leaf,
         sweep=sweep,
         n_hdbscan=0,
         capped=False,
         children=children,
     )
+    tree.recount()
+    return tree
+
+
+def _push_down(group: np.ndarray, parent: np.ndarray, weight: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Superpoints assigned to a group with children move to the nearest child, top-down."""
+    k = parent.size
+    kids: list[list[int]] = [[] for _ in range(k)]
+    for c in range(1, k):
+        kids[parent[c]].append(c)
+    depth = np.zeros(k, np.int64)
+    for c in range(1, k):
+        depth[c] = depth[parent[c]] + 1
+    # subtree centres from the first assignment
+    sums = np.zeros((k, centres.shape[1]))
+    mass = np.zeros(k)
+    np.add.at(sums, group, centres * weight[:, None])
+    np.add.at(mass, group, weight)
+    for g in np.argsort(depth)[::-1]:
+        if parent[g] >= 0:
+            sums[parent[g]] += sums[g]
+            mass[parent[g]] += mass[g]
+    mean = sums / np.maximum(mass, 1e-12)[:, None]
+    group = group.copy()
+    for g in np.argsort(depth, kind="stable"):
+        if not kids[g]:
+            continue
+        own = np.flatnonzero(group == g)
+        if own.size == 0:
+            continue
+        ch = np.asarray(kids[g])
+        d = ((centres[own, None, :] - mean[None, ch, :]) ** 2).sum(-1)
+        group[own] = ch[d.argmin(1)]
+    return group
 
 
 def _assign(dnode: int, g: int, left, right, m: int, sp_node: np.ndarray) -> None:

@@ -256,7 +256,7 @@ def export_work(work: str | os.PathLike, out: str | os.PathLike, cfg=None) -> Ex
                 "named levels by the rule 'eps' instead of 'supervision'"
             )
             rule = "eps"
-    leaf, propagated = propagate_groups(means, tree.leaf, exported & ~clustered)
+    leaf, propagated = propagate_groups(means, tree.leaf, finite & ~clustered)
     tree.leaf = leaf
     tree.recount()
     if cuts is not None:
