@@ -32,7 +32,7 @@ def add_config_args(parser: argparse.ArgumentParser) -> None:
         "--config",
         metavar="FILE",
         default=None,
-        help="YAML config (a path, or a preset name from configs/: default, demo, quick); missing keys keep defaults",
+        help="YAML config (a path, or a preset name: default, demo, quick); missing keys keep defaults",
     )
     parser.add_argument(
         "--set",

@@ -6,7 +6,7 @@ the colour stage, the grouping stage, export, per-view level renders and the eva
 ``DIR/report.md`` collects the metrics, the timings and pictures (level renders of a few views and
 a viewer screenshot). Every stage is resumable: rerunning the command reuses what is finished.
 
-Presets: ``configs/demo.yaml`` (under 10 minutes on 2 cores) and ``configs/quick.yaml`` (about two
+Presets ``demo`` (under 10 minutes on 2 cores) and ``quick`` (about two
 minutes; what CI runs). The scene's size is part of the preset table below, not of the config.
 """
 

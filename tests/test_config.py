@@ -1,15 +1,16 @@
 import dataclasses
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
-from h2g_points.config import CONFIG_DIR, Config, dump_config, load_config, to_dict
+from h2g_points.config import PRESET_DIR, Config, dump_config, load_config, to_dict
 from h2g_points.errors import InputError
 
 
 def test_defaults_are_the_papers_values():
-    cfg = load_config(CONFIG_DIR / "default.yaml")
+    cfg = load_config(PRESET_DIR / "default.yaml")
     g, loss = cfg.grouping, cfg.loss
     assert g.feature_dim == 256 and g.rays_per_iter == 8192 and g.iterations == 20000
     assert (g.lr, g.lr_final, g.warmup, g.weight_decay, g.grad_clip) == (1e-3, 1e-4, 1000, 1e-6, 1.0)
@@ -21,13 +22,26 @@ def test_defaults_are_the_papers_values():
 
 def test_default_yaml_matches_dataclasses():
     # the file is the saved copy of the dataclass defaults, in both directions
-    assert to_dict(load_config(CONFIG_DIR / "default.yaml")) == to_dict(Config())
-    rc = subprocess.run([sys.executable, "tools/write_default_config.py", "--check"], cwd=CONFIG_DIR.parent)
+    assert to_dict(load_config(PRESET_DIR / "default.yaml")) == to_dict(Config())
+    repo = Path(__file__).resolve().parent.parent
+    rc = subprocess.run([sys.executable, "-m", "tools.write_default_config", "--check"], cwd=repo)
     assert rc.returncode == 0
 
 
+def test_presets_ship_inside_the_package_and_load_by_name(tmp_path, monkeypatch):
+    import h2g_points
+
+    assert PRESET_DIR.is_relative_to(Path(h2g_points.__file__).parent)
+    assert {"default", "demo", "quick"} <= {p.stem for p in PRESET_DIR.glob("*.yaml")}
+    monkeypatch.chdir(tmp_path)  # far from the checkout
+    (tmp_path / "quick").mkdir()  # a folder named like a preset (an --out folder, say) is no config
+    assert load_config("quick").grouping.iterations == 400
+    with pytest.raises(InputError, match="nor a preset: bench_quality, default, demo, quick"):
+        load_config("fast")
+
+
 def test_every_preset_loads():
-    presets = sorted(CONFIG_DIR.glob("*.yaml"))
+    presets = sorted(PRESET_DIR.glob("*.yaml"))
     assert presets
     for p in presets:
         load_config(p)

@@ -472,3 +472,31 @@ def test_demo_size_scene_has_several_thousand_points(tmp_path):
     assert s.points > 3000 and s.mean_track_length > 4
     rec = pycolmap.Reconstruction(str(tmp_path / "demo" / "sparse" / "0"))
     assert rec.num_points3D() == s.points
+
+
+def test_without_embreex_trimesh_casts_the_same_view(monkeypatch):
+    """Where embreex is missing (it is x86_64-only) the scenes are cast by trimesh's own ray caster
+    (about 100x slower): the same part at every pixel, the same image."""
+    from h2g_points.scene.synth_render import World, render_view
+
+    _, layout, cams = build_scene(PRESETS["tabletop"], 0, 2, (40, 30))
+    parts = layout.parts()
+
+    def render(world):
+        return render_view(world, cams[1], layout.light, 2.4, 0.22, 1, np.random.default_rng(3))
+
+    monkeypatch.setitem(sys.modules, "trimesh.ray.ray_pyembree", None)  # "import" raises ImportError
+    fallback = World(parts)
+    assert fallback.caster == "trimesh"
+    with pytest.raises(InputError, match="embreex"):
+        World(parts, caster="embree")
+    img, part = render(fallback)
+    monkeypatch.undo()
+    pytest.importorskip("embreex")
+    embree = World(parts)
+    assert embree.caster == "embree"
+    ref_img, ref_part = render(embree)
+    assert (part >= 0).all() and len(np.unique(part)) >= 10  # the room's walls close every ray
+    # measured: identical; Embree intersects in float32, so a pixel on a silhouette might differ
+    assert (part != ref_part).sum() <= 1
+    assert np.abs(img.astype(int) - ref_img).mean() < 0.05

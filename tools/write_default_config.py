@@ -1,4 +1,4 @@
-"""Write configs/default.yaml from the config dataclasses' defaults (the paper's values).
+"""Write h2g_points/config/presets/default.yaml from the config dataclasses' defaults (the paper's values).
 
 python tools/write_default_config.py          # rewrite the file
 python tools/write_default_config.py --check  # exit 1 if the file is out of date
@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from h2g_points.config import CONFIG_DIR, Config, dump_config
+from h2g_points.config import PRESET_DIR, Config, dump_config
 
 HEADER = """\
 # The paper's settings (H2G, appendix "Implementation details") and this project's choices where
@@ -23,7 +23,7 @@ def main() -> int:
     ap.add_argument("--check", action="store_true")
     args = ap.parse_args()
     text = HEADER + dump_config(Config())
-    path = CONFIG_DIR / "default.yaml"
+    path = PRESET_DIR / "default.yaml"
     if args.check:
         if not path.exists() or path.read_text() != text:
             print(f"{path} is out of date: run python tools/write_default_config.py", file=sys.stderr)

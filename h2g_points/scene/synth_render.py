@@ -1,5 +1,5 @@
-"""Ray-casting renderer of the synthetic scenes (trimesh + Embree), independent of the project's
-rasteriser: Lambert shading of procedural solid textures under one point light with cast shadows,
+"""Ray-casting renderer of the synthetic scenes (trimesh; Embree where embreex is installed),
+independent of the project's rasteriser: Lambert shading of procedural solid textures under one point light with cast shadows,
 an ambient sky term, optional supersampling, and the part index of the pixel-centre ray of every
 pixel (from which the ground-truth label maps are made).
 
@@ -9,12 +9,13 @@ pixel centres at +0.5, so the ray of pixel (row i, column j) passes through (j +
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
 import trimesh
 
-from h2g_points.errors import MissingExtraError
+from h2g_points.errors import InputError
 from h2g_points.scene.synth_shapes import SMOOTH_ANGLE, Part, albedo, linear_to_srgb
 
 SHADOW_OFFSET = 1e-4  # metres: shadow rays start this far off the surface
@@ -77,16 +78,36 @@ def intrinsics(width: int, height: int, hfov_deg: float) -> np.ndarray:
     return np.array([[f, 0.0, width / 2], [0.0, f, height / 2], [0.0, 0.0, 1.0]])
 
 
-class World:
-    """Every part of the scene as one triangle soup for Embree, with per-face part indices and
-    per-corner smooth normals (vertices are split at edges sharper than ``SMOOTH_ANGLE``)."""
+RAY_CASTERS = ("auto", "embree", "trimesh")
 
-    def __init__(self, parts: list[Part]):
+
+def ray_caster(mesh, name: str | None = None):
+    """``(name, intersector)`` of ``mesh``: Embree (embreex, x86_64 only) or trimesh's own ray-triangle
+    caster (pure numpy and rtree, slower). ``name`` None reads ``H2G_RAY_CASTER`` (default ``auto``:
+    Embree when embreex imports, else trimesh's)."""
+    name = name or os.environ.get("H2G_RAY_CASTER", "auto") or "auto"
+    if name not in RAY_CASTERS:
+        raise InputError(f"H2G_RAY_CASTER: expected one of {', '.join(RAY_CASTERS)}, got {name!r}")
+    if name in ("auto", "embree"):
         try:
             from trimesh.ray.ray_pyembree import RayMeshIntersector
-        except ImportError as exc:  # pragma: no cover - embreex is a dependency on x86_64
-            raise MissingExtraError("embreex", "test", "synthetic scenes (Embree ray casting)") from exc
+        except ImportError as exc:
+            if name == "embree":
+                raise InputError(
+                    "H2G_RAY_CASTER=embree: expected the package embreex (x86_64 only), found none installed"
+                ) from exc
+        else:
+            return "embree", RayMeshIntersector(mesh)
+    from trimesh.ray.ray_triangle import RayMeshIntersector
 
+    return "trimesh", RayMeshIntersector(mesh)
+
+
+class World:
+    """Every part of the scene as one triangle soup for the ray caster (:func:`ray_caster`), with per-face part indices and
+    per-corner smooth normals (vertices are split at edges sharper than ``SMOOTH_ANGLE``)."""
+
+    def __init__(self, parts: list[Part], caster: str | None = None):
         verts, faces, vnormals, face_part = [], [], [], []
         nv = 0
         for k, part in enumerate(parts):
@@ -104,12 +125,12 @@ class World:
         self.face_normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
         self.corner_normals = np.concatenate(vnormals)[F]  # [F,3,3]
         self.face_part = np.concatenate(face_part)
-        self._caster = RayMeshIntersector(self.mesh)
+        self.caster, self._caster = ray_caster(self.mesh, caster)
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """First hit of each ray: triangle index [B] (-1: none) and distance [B] (inf: none).
 
-        Embree finds the triangle (float32); the distance is recomputed in float64 on its plane.
+        The caster finds the triangle (Embree: float32); the distance is recomputed in float64 on its plane.
         """
         origins = np.ascontiguousarray(np.broadcast_to(origins, dirs.shape), dtype=np.float64)
         tri = np.asarray(self._caster.intersects_first(origins, dirs), dtype=np.int64)

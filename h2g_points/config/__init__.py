@@ -17,6 +17,7 @@ import os
 import types
 import typing
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any, Literal, Union, get_args, get_origin
 
@@ -29,7 +30,9 @@ from h2g_points.scene.config import SceneConfig
 from h2g_points.supervision.config import SupervisionConfig
 from h2g_points.train.config import ColourConfig, GroupingConfig, LossConfig
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+PRESET_DIR = Path(os.fspath(resources.files(__name__) / "presets"))
+"""The presets shipped inside the package (``default``, ``demo``, ``quick``, ``bench_quality``)."""
+CONFIG_DIR = PRESET_DIR  # the old name
 
 
 @dataclass
@@ -192,14 +195,21 @@ def _parse_override(item: str) -> dict:
 
 
 def resolve_config_path(path: str | os.PathLike) -> Path:
-    """A config path as given, or the name of a preset in ``configs/`` (``demo`` -> configs/demo.yaml)."""
+    """A config path as given, or the name of a preset shipped in the package (``demo`` ->
+    ``h2g_points/config/presets/demo.yaml``)."""
     p = Path(path)
-    if p.exists():
+    if p.is_file():
         return p
-    for cand in (CONFIG_DIR / p, CONFIG_DIR / f"{p}.yaml"):
-        if cand.exists():
+    for cand in (PRESET_DIR / p, PRESET_DIR / f"{p}.yaml"):
+        if cand.is_file():
             return cand
-    raise InputError(f"--config {path}: no such file (nor a preset in {CONFIG_DIR})")
+    names = ", ".join(preset_names())
+    raise InputError(f"--config {path}: no such file (nor a preset: {names})")
+
+
+def preset_names() -> list[str]:
+    """The names of the shipped presets (``--config NAME``)."""
+    return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
 
 
 def read_yaml(path: Path) -> dict:
