@@ -40,6 +40,22 @@ def test_presets_ship_inside_the_package_and_load_by_name(tmp_path, monkeypatch)
         load_config("fast")
 
 
+def test_config_import_stays_light():
+    """``import h2g_points.config`` loads no torch, no tqdm and no stage code (only errors, utils, yaml)."""
+    code = (
+        "import sys, h2g_points.config as c; c.load_config('demo'); "
+        "mods = [m for m in sys.modules if m.split('.')[0] in ('torch', 'tqdm') or m.startswith('h2g_points.')]; "
+        "print(' '.join(sorted(mods)))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout.split()
+    assert not [m for m in out if m.split(".")[0] in ("torch", "tqdm")], out
+    stages = ("scene", "supervision", "train", "export", "eval")
+    assert not [m for m in out if m.split(".")[1] in stages], out
+    assert "h2g_points.config" in out
+
+
 def test_every_preset_loads():
     presets = sorted(PRESET_DIR.glob("*.yaml"))
     assert presets
@@ -122,3 +138,19 @@ def test_num_threads_applies_from_python_too():
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+
+
+def test_choice_fields_list_their_choices_in_one_line():
+    from h2g_points.config import ExportConfig
+
+    with pytest.raises(
+        InputError,
+        match=r"^config key 'grouping.variant': expected one of 'hyperbolic', 'euclidean', got 'sphere'$",
+    ):
+        load_config(overrides=["grouping.variant=sphere"])
+    with pytest.raises(
+        InputError, match=r"'supervision.builtin_strategies\[1\]': expected one of 'boundary'"
+    ):
+        load_config(overrides=["supervision.builtin_strategies=[boundary, colour]"])
+    with pytest.raises(InputError, match="'export.level_rule': expected one of 'eps', 'depth', got 'height'"):
+        ExportConfig(level_rule="height").validate()  # a section built in code is checked by validate()

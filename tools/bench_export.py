@@ -58,7 +58,7 @@ def run_export(work: Path, out: Path, gt, **settings) -> dict:
 
 
 def fit_time(x: np.ndarray, dim: int) -> float:
-    from h2g_points.export.config import ExportConfig
+    from h2g_points.config.export import ExportConfig
     from h2g_points.export.hierarchy import _fit_tree, _reduce
 
     cfg = ExportConfig()

@@ -25,8 +25,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from benchmarks_md import machine_line, update_section  # noqa: E402
 
+from h2g_points.config.train import LossConfig  # noqa: E402
 from h2g_points.geometry import lorentz  # noqa: E402
-from h2g_points.train.config import LossConfig  # noqa: E402
 from h2g_points.train.losses import Forest, hierarchy_loss  # noqa: E402
 
 

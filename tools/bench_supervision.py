@@ -37,7 +37,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from benchmarks_md import machine_line, update_section  # noqa: E402
 
-from h2g_points.supervision.config import SupervisionConfig  # noqa: E402
+from h2g_points.config.supervision import SupervisionConfig  # noqa: E402
 from h2g_points.supervision.pipeline import supervise_image  # noqa: E402
 from h2g_points.supervision.proposals import image_proposals  # noqa: E402
 

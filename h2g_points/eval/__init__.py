@@ -12,6 +12,7 @@ Pure protocol functions (numpy) first, then the I/O:
 - :mod:`~h2g_points.eval.pipeline`: ``evaluate(out, gt, cfg)`` (``h2g-points eval OUT --gt GT``).
 """
 
+from h2g_points.config.eval import EvalConfig
 from h2g_points.eval.completeness import (
     CompletenessResult,
     affinity_map,
@@ -20,7 +21,6 @@ from h2g_points.eval.completeness import (
     mean_completeness,
     threshold_grid,
 )
-from h2g_points.eval.config import EvalConfig
 from h2g_points.eval.garfield import (
     EvalCamera,
     QuerySet,

@@ -3,7 +3,7 @@
 The tree is grown as the paper's group-recall protocol grows candidate groups (appendix B.2), applied
 to splats instead of pixels: start with one leaf holding every splat; for each cluster-selection
 epsilon of a coarse-to-fine schedule (``cfg.sweep``: a few coarser steps, then the paper's 0.50 down
-to 0.002; see :mod:`h2g_points.export.config`), cluster every current leaf with HDBSCAN in tangent space
+to 0.002; see :mod:`h2g_points.config.export`), cluster every current leaf with HDBSCAN in tangent space
 (``min_cluster_size`` = ``min_samples`` = 30), join noise splats to the nearest cluster, discard
 clusters smaller than ``min_cluster_size``, and make every accepted cluster a child node, which is
 a leaf for the next (smaller) epsilons. A leaf that HDBSCAN leaves whole stays a leaf.
@@ -38,8 +38,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from h2g_points.config.export import ExportConfig
 from h2g_points.errors import InputError
-from h2g_points.export.config import ExportConfig
 from h2g_points.utils.progress import progress
 
 

@@ -7,7 +7,7 @@ splat initialisation from the sparse points (:func:`init_splats`), synthetic sce
     splats = init_splats(scene, cfg.scene, seed=0)
 
 The names are imported on first use, so that ``h2g_points.config`` (which reads
-:class:`~h2g_points.scene.config.SceneConfig`) and the CLI's ``--help`` stay light.
+:class:`~h2g_points.config.scene.SceneConfig`) and the CLI's ``--help`` stay light.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ _EXPORTS = {
     "View": "h2g_points.scene.colmap",
     "load_scene": "h2g_points.scene.colmap",
     "read_model": "h2g_points.scene.colmap",
-    "SceneConfig": "h2g_points.scene.config",
+    "SceneConfig": "h2g_points.config.scene",
     "init_splats": "h2g_points.scene.init",
     "reconstruct": "h2g_points.scene.sfm",
 }

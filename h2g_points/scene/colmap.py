@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from h2g_points.config.scene import SceneConfig
 from h2g_points.errors import InputError
-from h2g_points.scene.config import SceneConfig
 from h2g_points.scene.undistort import ViewCamera, model_num_params, supported_models, target_size
 
 MODEL_FILES = ("cameras", "images", "points3D")

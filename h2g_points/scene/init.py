@@ -19,8 +19,8 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from h2g_points.config.scene import SceneConfig
 from h2g_points.errors import InputError
-from h2g_points.scene.config import SceneConfig
 from h2g_points.splats import Splats
 
 _DENSIFY_NEIGHBORS = 8

@@ -158,7 +158,7 @@ def reconstruct(
     """Reconstruct a COLMAP scene from the photos in ``photos_dir`` and write it to ``scene_dir``.
 
     ``max_side`` is the longest image side used for feature extraction (the written images keep the
-    photos' resolution; :class:`~h2g_points.scene.config.SceneConfig` resizes at load time).
+    photos' resolution; :class:`~h2g_points.config.scene.SceneConfig` resizes at load time).
     ``single_camera`` makes all photos share one camera; otherwise COLMAP groups photos of the same
     size and EXIF focal length. The largest model is kept when the mapper finds several.
     """

@@ -27,7 +27,7 @@ _EXPORTS = {
     "build_leaves": "h2g_points.supervision.leaves",
     "image_proposals": "h2g_points.supervision.proposals",
     "leaf_descriptors": "h2g_points.supervision.descriptors",
-    "SupervisionConfig": "h2g_points.supervision.config",
+    "SupervisionConfig": "h2g_points.config.supervision",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -32,9 +32,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from h2g_points.config.train import LossConfig
 from h2g_points.errors import InputError
 from h2g_points.geometry import lorentz
-from h2g_points.train.config import LossConfig
 
 __all__ = [
     "Forest",

@@ -5,10 +5,10 @@ from __future__ import annotations
 import os
 import sys
 
-from tqdm.auto import tqdm
-
 
 def progress(iterable=None, *, total=None, desc=None, leave=True, **kwargs):
+    from tqdm.auto import tqdm  # here, so that importing the package's helpers stays light
+
     disable = os.environ.get("H2G_PROGRESS", "1") in ("0", "false", "no")
     return tqdm(
         iterable,

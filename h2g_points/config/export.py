@@ -1,0 +1,139 @@
+"""Settings of the export: features -> hierarchy of groups -> per-level labels (section ``export``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from h2g_points.config.fields import check_choices
+from h2g_points.errors import InputError
+
+# The paper's coarse-to-fine HDBSCAN cluster-selection epsilon schedule (appendix B.2, group recall):
+# "0.05 steps from 0.50 to 0.20, 0.025 steps from 0.20 to 0.10, 0.01--0.015 steps from 0.10 to 0.04,
+# 0.005 steps from 0.04 to 0.02, and smaller steps down to 0.002". The 0.10..0.04 band is read as 0.01
+# steps and the last band as 0.015, 0.01, 0.0075, 0.005, 0.0035, 0.002 (the paper lists no values).
+EPS_SCHEDULE = (
+    [round(0.50 - 0.05 * i, 4) for i in range(7)]  # 0.50 .. 0.20
+    + [round(0.175 - 0.025 * i, 4) for i in range(4)]  # 0.175 .. 0.10
+    + [0.09, 0.08, 0.07, 0.06, 0.05, 0.04]
+    + [0.035, 0.03, 0.025, 0.02]
+    + [0.015, 0.01, 0.0075, 0.005, 0.0035, 0.002]
+)
+
+# Coarser steps swept before the paper's schedule. The paper's sweep (for a flat pool of candidate
+# groups in one rendered view) starts at 0.50, so every split wider than 0.50 happens in its first
+# step and groups separated by 1.0 and by 3.0 land at the same depth of the tree. With tangent norms
+# up to loss.max_norm = 4, root groups can be that far apart; these steps give them their own depth.
+EPS_COARSE = (4.0, 3.0, 2.0, 1.5, 1.0, 0.75)
+
+DEFAULT_LEVEL_NAMES = ("coarse", "medium", "fine")
+
+
+def level_names_for(levels: int, names: list[str] | tuple[str, ...] = DEFAULT_LEVEL_NAMES) -> list[str]:
+    """``names`` when there are ``levels`` of them, else coarse, medium_1 .. medium_{L-2}, fine."""
+    if len(names) == levels:
+        return list(names)
+    if levels == 1:
+        return ["coarse"]
+    if levels == 2:
+        return ["coarse", "fine"]
+    if levels == 3:
+        return list(DEFAULT_LEVEL_NAMES)
+    return ["coarse"] + [f"medium_{i}" for i in range(1, levels - 1)] + ["fine"]
+
+
+@dataclass
+class ExportConfig:
+    levels: int = 3
+    """Number of named levels cut through the group tree (level_0 coarsest)."""
+    level_names: list[str] = field(default_factory=lambda: list(DEFAULT_LEVEL_NAMES))
+    """Names of the levels; when their count differs from 'levels': coarse, medium_1.., fine."""
+    level_rule: Literal["eps", "depth"] = "eps"
+    """How levels cut the tree: 'eps' (by the epsilon that made each node, in bands separated by the
+    largest jumps in scale between the epsilons at which the tree split) or 'depth' (level k = depth k+1)."""
+    level_eps: list[float] = field(default_factory=list)
+    """Rule 'eps': the lowest epsilon of each level's band, one per level, coarse to fine ([]: automatic)."""
+    eps_coarse: list[float] = field(default_factory=lambda: list(EPS_COARSE))
+    """Coarser epsilons swept before eps_schedule (set [] for the paper's sweep alone)."""
+    eps_schedule: list[float] = field(default_factory=lambda: list(EPS_SCHEDULE))
+    """HDBSCAN cluster-selection epsilons, coarse to fine (tangent-space distances; the paper's)."""
+    min_cluster_size: int = 30
+    min_samples: int = 30
+    cluster_selection_method: Literal["leaf", "eom"] = "leaf"
+    """HDBSCAN's cluster selection, 'leaf' or 'eom' (the paper names none). With 'leaf' the clusters
+    of a node at epsilon are those of its HDBSCAN tree that exist at that distance; 'eom' keeps a
+    node whole at every epsilon when the whole is more stable than its parts, which stops the sweep
+    early on noisy features (docs/export.md)."""
+    allow_single_cluster: bool = True
+    """Let HDBSCAN keep a node whole, so that a node splits only at an epsilon below the distance
+    between its parts (with false, every node splits at the first epsilon, whatever its scale)."""
+    max_nodes: int = 10000
+    max_cluster_points: int = 20000
+    """HDBSCAN runs on at most this many splats per node (a seeded random subset); the rest join the
+    cluster of their nearest clustered splat."""
+    pca_dim: int = 32
+    """Per node, project the features on their top principal axes before HDBSCAN (0: no PCA)."""
+    render_top_k: int = 8
+    """render-levels: contributors per pixel whose weights vote for its label."""
+    render_min_alpha: float = 0.5
+    """render-levels: pixels whose accumulated alpha is below this get label 0 (none)."""
+    overlay_opacity: float = 0.5
+    """render-levels: weight of the group colours over the photo in the overlays."""
+
+    def validate(self) -> None:
+        check_choices(self, "export")
+        if self.levels < 1:
+            raise InputError(f"config key 'export.levels': expected >= 1, got {self.levels}")
+        if not self.eps_schedule:
+            raise InputError("config key 'export.eps_schedule': expected at least one epsilon, got []")
+        for name in ("eps_coarse", "eps_schedule"):
+            if any(e <= 0 for e in getattr(self, name)):
+                raise InputError(
+                    f"config key 'export.{name}': every epsilon must be > 0, got {getattr(self, name)}"
+                )
+        sweep = self.sweep
+        if any(b > a for a, b in zip(sweep, sweep[1:])):
+            raise InputError(
+                f"config keys 'export.eps_coarse' + 'export.eps_schedule': expected coarse to fine (non-increasing), got {sweep}"
+            )
+        if self.level_eps:
+            if len(self.level_eps) != self.levels:
+                raise InputError(
+                    f"config key 'export.level_eps': expected {self.levels} values (one per level), got {self.level_eps}"
+                )
+            if any(b > a for a, b in zip(self.level_eps, self.level_eps[1:])) or min(self.level_eps) <= 0:
+                raise InputError(
+                    f"config key 'export.level_eps': expected positive values, coarse to fine (non-increasing), got {self.level_eps}"
+                )
+        for name in ("min_cluster_size", "min_samples"):
+            if getattr(self, name) < 2:
+                raise InputError(f"config key 'export.{name}': expected >= 2, got {getattr(self, name)}")
+        if not 2 <= self.max_nodes <= 65535:
+            raise InputError(
+                f"config key 'export.max_nodes': expected 2..65535 (label maps are uint16), got {self.max_nodes}"
+            )
+        if self.max_cluster_points < 2 * self.min_cluster_size:
+            raise InputError(
+                f"config key 'export.max_cluster_points': expected >= 2 * min_cluster_size = {2 * self.min_cluster_size}, got {self.max_cluster_points}"
+            )
+        if self.pca_dim < 0:
+            raise InputError(f"config key 'export.pca_dim': expected >= 0 (0: no PCA), got {self.pca_dim}")
+        if self.render_top_k < 1:
+            raise InputError(f"config key 'export.render_top_k': expected >= 1, got {self.render_top_k}")
+        if not 0.0 <= self.render_min_alpha <= 1.0:
+            raise InputError(
+                f"config key 'export.render_min_alpha': expected a value in [0, 1], got {self.render_min_alpha}"
+            )
+        if not 0.0 <= self.overlay_opacity <= 1.0:
+            raise InputError(
+                f"config key 'export.overlay_opacity': expected a value in [0, 1], got {self.overlay_opacity}"
+            )
+
+    @property
+    def sweep(self) -> list[float]:
+        """The epsilons swept, coarse to fine: eps_coarse then eps_schedule."""
+        return [float(e) for e in (*self.eps_coarse, *self.eps_schedule)]
+
+    @property
+    def names(self) -> list[str]:
+        return level_names_for(self.levels, self.level_names)

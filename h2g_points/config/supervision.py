@@ -1,0 +1,128 @@
+"""Settings of the 2D hierarchy supervision (section ``supervision``; paper Sec. 3.1, appendix A).
+
+Real checkpoints (none ship with the package; download them yourself, e.g. with
+``huggingface-cli download facebook/sam-vit-huge --local-dir ckpt/sam-vit-huge``):
+
+- SAM: ``facebook/sam-vit-huge`` (the paper's ViT-H) or ``facebook/sam-vit-base`` (faster); set
+  ``supervision.proposals=sam`` and ``supervision.sam_checkpoint=ckpt/sam-vit-huge``.
+- DINO: ``facebook/dinov3-vitb16-pretrain-lvd1689m`` (the paper's DINOv3; gated, accept the licence
+  on Hugging Face first) or ``facebook/dinov2-base``; set ``supervision.descriptors=dino`` and
+  ``supervision.dino_checkpoint=ckpt/dinov2-base``.
+
+Both need the ``models`` extra (``pip install 'h2g-points[models]'``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal, get_args
+
+from h2g_points.config.fields import check_choices
+from h2g_points.errors import InputError
+
+ProposalSource = Literal["builtin", "sam", "folder", "oracle"]
+DescriptorSource = Literal["builtin", "dino", "folder"]
+TreeMode = Literal["spectral", "containment"]
+PROPOSAL_SOURCES = get_args(ProposalSource)
+DESCRIPTOR_SOURCES = get_args(DescriptorSource)
+TREE_MODES = get_args(TreeMode)
+
+
+@dataclass
+class SupervisionConfig:
+    proposals: ProposalSource = "builtin"
+    """Mask proposal source: 'builtin' (no weights), 'sam' (local checkpoint), 'folder', 'oracle'."""
+    proposals_path: str = ""
+    """Folder of precomputed masks ('folder' source): per image <stem>.json (SAM's records, RLE or
+    boolean 'segmentation'), <stem>.npz ('masks' bool [M,H,W]) or a folder <stem>/ of PNG masks."""
+    sam_checkpoint: str = ""
+    """Local folder of a transformers SamModel checkpoint ('sam' source), e.g. facebook/sam-vit-huge."""
+    sam_points_per_side: int = 32
+    sam_points_per_batch: int = 64
+    sam_pred_iou_thresh: float = 0.88
+    sam_stability_score_thresh: float = 0.95
+    sam_stability_score_offset: float = 1.0
+    sam_box_nms_thresh: float = 0.7
+    sam_min_mask_region_area: int = 100
+    descriptors: DescriptorSource = "builtin"
+    """Region descriptor source: 'builtin' (no weights), 'dino' (local checkpoint), 'folder'."""
+    descriptors_path: str = ""
+    """Folder of precomputed feature maps ('folder' descriptors): <stem>.npy [h,w,D] or <stem>.npz
+    with 'features' [h,w,D], any grid size (mapped onto the image by relative position)."""
+    dino_checkpoint: str = ""
+    """Local folder of a transformers Dinov2Model or DINOv3ViTModel checkpoint."""
+    dino_max_side: int = 448
+    """Longer side of the image fed to DINO (rounded to the patch size)."""
+    model_device: str = "cpu"
+    """Torch device for the SAM and DINO models ('cpu', 'cuda', 'auto': cuda when available)."""
+    builtin_work_side: int = 400
+    """'builtin' proposals: longer side of the working image for over-segmentation and merging."""
+    builtin_segment_scale: float = 60.0
+    """'builtin' proposals: Felzenszwalb scale of the base over-segmentation (at the working size)."""
+    builtin_levels: list[int] = field(default_factory=lambda: [64, 32, 16, 8])
+    """'builtin' proposals: region counts at which the merge hierarchy is cut into proposals."""
+    builtin_strategies: list[Literal["boundary", "appearance"]] = field(
+        default_factory=lambda: ["boundary", "appearance"]
+    )
+    """'builtin' proposals: merge criteria, each a hierarchy of its own; two give overlapping masks as
+    SAM's are ('boundary': edge strength first; 'appearance': colour and texture histograms first)."""
+    builtin_min_area: float = 0.002
+    """'builtin' proposals: smallest proposal as a fraction of the image area."""
+    builtin_max_area: float = 0.95
+    """'builtin' proposals: larger regions (nearly the whole image) are not proposals."""
+    containment: float = 0.8
+    """A mask's parent is the smallest larger proposal containing more than this fraction of it."""
+    closing_kernel: int = 5
+    """Morphological closing of each leaf (pixels, odd; 0 or 1: none)."""
+    min_leaf_area: int = 64
+    """Connected leaf components smaller than this (pixels at processing size) are dropped."""
+    tree_mode: TreeMode = "spectral"
+    """'spectral' (the paper): per root group, recursive spectral bisection over all its leaves.
+    'containment': the proposals' containment forest above the leaves, spectral bisection only among
+    the children of one proposal (see h2g_points.supervision.pipeline.build_forest). Measured on the
+    synthetic tabletop (BENCHMARKS.md, "supervision"; triplet accuracy against the ground-truth
+    hierarchy): builtin proposals 0.60 spectral vs 0.59 containment, oracle proposals 0.83 vs 0.87.
+    No consistent win with the default builtin sources, so the paper's mode stays the default;
+    'containment' is better when the proposals themselves are good (oracle, likely SAM)."""
+    flatten_gap: float = 0.0
+    """Merge an internal node into its parent when their heights differ by less than this (0: binary trees)."""
+    max_side: int = 0
+    """Process images at this longer side (0: the scene's size); label maps are resized back."""
+    views: Literal["all", "train"] = "all"
+    """Which views get supervision: 'all' or 'train' (the scene's training views)."""
+    preview: bool = True
+    """Write WORK/supervision/preview/<stem>.png (leaves coloured by tree) for a person to look at."""
+    workers: int = 2
+    """Worker processes (images in parallel); 0 or 1: in this process."""
+
+    def validate(self) -> None:
+        def bad(key: str, expected: str, got) -> InputError:
+            return InputError(f"config key 'supervision.{key}': expected {expected}, got {got!r}")
+
+        check_choices(self, "supervision")
+        if not 0.0 < self.containment <= 1.0:
+            raise bad("containment", "a number in (0, 1]", self.containment)
+        for key in ("sam_points_per_side", "sam_points_per_batch", "dino_max_side", "builtin_work_side"):
+            if getattr(self, key) <= 0:
+                raise bad(key, "a positive integer", getattr(self, key))
+        for key in ("closing_kernel", "min_leaf_area", "max_side", "workers", "sam_min_mask_region_area"):
+            if getattr(self, key) < 0:
+                raise bad(key, "an integer >= 0", getattr(self, key))
+        if self.flatten_gap < 0:
+            raise bad("flatten_gap", "a number >= 0", self.flatten_gap)
+        if self.builtin_segment_scale <= 0:
+            raise bad("builtin_segment_scale", "a positive number", self.builtin_segment_scale)
+        if not self.builtin_levels or any(k < 1 for k in self.builtin_levels):
+            raise bad("builtin_levels", "a non-empty list of region counts >= 1", self.builtin_levels)
+        if not self.builtin_strategies:
+            raise bad(
+                "builtin_strategies", "a non-empty list of 'boundary' / 'appearance'", self.builtin_strategies
+            )
+        if not 0.0 <= self.builtin_min_area < self.builtin_max_area <= 1.0:
+            raise bad(
+                "builtin_min_area/builtin_max_area",
+                "0 <= min < max <= 1",
+                (self.builtin_min_area, self.builtin_max_area),
+            )
+        if self.model_device not in ("cpu", "cuda", "auto") and not self.model_device.startswith("cuda:"):
+            raise bad("model_device", "'cpu', 'cuda', 'cuda:N' or 'auto'", self.model_device)

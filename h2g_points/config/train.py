@@ -1,0 +1,174 @@
+"""Settings of both training stages and of the hierarchy losses (sections ``colour``, ``grouping``,
+``loss``). Defaults are the paper's (appendix "Implementation details") where it gives them."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from h2g_points.config.fields import check_choices
+from h2g_points.errors import InputError
+
+
+@dataclass
+class ColourConfig:
+    """Stage 1: fit the splats to the photos (L1 + D-SSIM)."""
+
+    iterations: int = 3000
+    image_scale: float = 0.5
+    """Train on photos resized by this factor."""
+    ssim_weight: float = 0.2
+    lr_means: float = 1.6e-4
+    """Learning rate of the means, times the scene extent (as in 3DGS)."""
+    lr_scales: float = 5e-3
+    lr_quats: float = 1e-3
+    lr_opacities: float = 5e-2
+    lr_colors: float = 2.5e-3
+    densify: bool = True
+    densify_from: int = 300
+    densify_until: int = 2000
+    densify_every: int = 100
+    densify_grad_threshold: float = 1e-3
+    """Average view-space positional gradient (NDC units) above which a splat is cloned or split.
+    3DGS uses 2e-4 on its exact 2-D gradients; ours are estimated from the 3-D ones (``|dL/dmean| z/f``)
+    and run higher (median ~3e-4 on the synthetic scenes after 100 iterations), hence 1e-3."""
+    densify_max_growth: float = 0.25
+    """One densification step adds at most this fraction of the current splats (largest gradients first)."""
+    prune_opacity: float = 0.005
+    max_splats: int = 300000
+    checkpoint_every: int = 1000
+    eval_every: int = 0
+    """Report held-out PSNR every N iterations (0: at the end only)."""
+
+
+@dataclass
+class GroupingConfig:
+    """Stage 2: per-splat tangent features trained with the hierarchy losses.
+
+    The paper's values where it gives them (D = 256, 20k iterations of 8192 rays, Adam 1e-3 -> 1e-4
+    with 1000 warm-up steps, weight decay 1e-6, clipping at 1.0). The rest was chosen on a synthetic
+    tabletop scene (16 views, oracle and builtin supervision) by 3D Completeness; the measurements are
+    in the training field notes (docs) and the defaults' docstrings below.
+    """
+
+    feature_dim: int = 256
+    curvature: float = 1.0
+    """Curvature c of the Lorentz model (not given by the paper; MERU learns c near 0.1..1; 1.0 here)."""
+    iterations: int = 20000
+    rays_per_iter: int = 8192
+    lr: float = 1e-3
+    lr_final: float = 1e-4
+    splat_lr_scale: float = 10.0
+    """The per-splat table's learning rate is ``lr`` (and ``lr_final``) times this; the head's is ``lr``.
+    The paper's rates are for a hash grid that every batch updates; a splat's row is updated only
+    when a batch of its views draws one of its rays, ~1/views of the steps, so at 1x the features
+    barely leave their initialisation (synthetic scene, 2000 iterations: 3D Completeness 0.51 at 1x,
+    0.60 at 10x, 0.62 at 30x, the feature radius growing from 0.3 to 1.2 and 1.4)."""
+    warmup: int = 1000
+    weight_decay: float = 1e-6
+    grad_clip: float = 1.0
+    top_k: int = 8
+    """Contributors per ray (the paper's high-weight sample set; 4 and 16 measured no better)."""
+    min_alpha: float = 0.5
+    """Rays are sampled among labelled pixels whose rendered alpha is at least this."""
+    head: Literal["none", "linear", "mlp"] = "linear"
+    """Projection head G: 'none', 'linear' or 'mlp'. 'linear' with ``splat_dim`` 32: as good as free
+    256-d vectors (and as 'mlp') on the synthetic scene, and the loss then runs on an isometric
+    33-d copy of the features (see :meth:`~h2g_points.train.field.GroupingField.loss_features`)."""
+    splat_dim: int = 32
+    """Dimension of the per-splat vectors u_i (0: feature_dim). Smaller needs a head to feature_dim.
+    16: 0.01 lower 3D Completeness, 64: 0.01 higher at 1.5x the time per iteration."""
+    pool_per_view: int = 65536
+    """Supervised rays kept per view (their top-K rendered once); 0 keeps all."""
+    init_std: float = 0.01
+    """Standard deviation of the initial per-splat vectors. Random directions of norm ~1 (0.1 in 256-d)
+    dominate every ray's feature for thousands of steps (3D Completeness 0.17 after 300 iterations
+    against 0.46 at 0.01); the leaf loss breaks the symmetry from a small start."""
+    variant: Literal["hyperbolic", "euclidean"] = "hyperbolic"
+    """'hyperbolic' (the method) or 'euclidean' (unit-sphere features with a contrastive loss)."""
+    euclidean_temperature: float = 0.1
+    checkpoint_every: int = 2000
+
+    def validate(self) -> None:
+        check_choices(self, "grouping")
+        if self.curvature <= 0:
+            raise InputError(f"config key 'grouping.curvature': expected > 0, got {self.curvature}")
+        for name in ("lr", "lr_final", "splat_lr_scale", "init_std"):
+            if not getattr(self, name) > 0:
+                raise InputError(f"config key 'grouping.{name}': expected > 0, got {getattr(self, name)}")
+        for name in ("feature_dim", "iterations", "rays_per_iter", "top_k"):
+            if getattr(self, name) < 1:
+                raise InputError(f"config key 'grouping.{name}': expected >= 1, got {getattr(self, name)}")
+        if self.splat_dim < 0:
+            raise InputError(f"config key 'grouping.splat_dim': expected >= 0, got {self.splat_dim}")
+
+
+@dataclass
+class LossConfig:
+    """The hierarchy objective (paper Sec. 3.2), see :func:`h2g_points.train.losses.hierarchy_loss`:
+    ``total = hierarchy_weight * (leaf_weight L_leaf + root_weight L_root + compact_weight L_comp
+    + lca_weight L_LCA) + norm_weight L_norm``; the ``use_*`` switches drop a term (the ablations).
+
+    The paper's "hierarchy loss is weighted by 0.5" is read as a factor on the four hierarchy terms
+    together (with their relative weights 1.0 / 2.0 / 1.0 / 0.05), the max-norm regulariser outside.
+    Values not given by the paper (compact_margin, max_norm, norm_weight, euclidean_margin) were
+    chosen at curvature c = 1 on a toy hierarchy (14 leaves, 3 roots, free features, Adam): see the
+    field notes. Distances are hyperbolic distances at the configured curvature.
+    """
+
+    hierarchy_weight: float = 0.5
+    """The paper's "hierarchy loss is weighted by 0.5": multiplies the four hierarchy terms."""
+    leaf_weight: float = 1.0
+    """Leaf angle term (the paper gives no separate weight: 1.0 inside the hierarchy loss)."""
+    root_weight: float = 2.0
+    compact_weight: float = 1.0
+    lca_weight: float = 0.05
+    norm_weight: float = 0.1
+    """Weight of the max-norm regulariser (outside hierarchy_weight). At 0.01 the squared hinge
+    barely acts (on the toy the radius ran 0.4 past a max_norm of 1.5); 0.1 holds it within ~0.2."""
+    tau_leaf: float = 0.22
+    tau_root: float = 0.20
+    tau_lca: float = 0.5
+    compact_margin: float = 0.25
+    """Compactness margin epsilon (hyperbolic distance; not given by the paper). At c = 1 trained leaf
+    prototypes sit ~1.5-2 apart at radius ~1.5-2; rays inside 0.25 of their prototype are left to the
+    angle losses. On the toy 0.25 gave tighter leaves (95th-percentile ray-prototype distance ~0.3)
+    and wider gaps than 0.1 (the pull fights the angle term, whose angle is ill-conditioned right at
+    the prototype) or 0.5 (~0.56)."""
+    max_norm: float = 4.0
+    """Max-norm regulariser: penalise ``ReLU(|log0(s)| - max_norm)^2``, the distance from the origin.
+    Trained toy features sit at radius ~1.5-2.5, so 4 only stops drift; it also keeps space
+    coordinates below sinh(4) ~ 27 at c = 1, where float32 pairwise angles stay accurate."""
+    root_centroid: Literal["prototypes", "rays"] = "prototypes"
+    """Root centroid: 'prototypes' (midpoint of leaf prototypes, the paper's text; every leaf counts
+    once) or 'rays' (the midpoint of the root's rays, its formula)."""
+    lca_triplets: int = 1024
+    """Triplets sampled per batch for the LCA ordering loss."""
+    euclidean_margin: float = 0.25
+    """Compactness margin of the Euclidean variant: chord distance on the unit sphere (orthogonal
+    leaves are 1.41 apart; 0.25 plays the part compact_margin plays in hyperbolic space)."""
+    use_leaf: bool = True
+    use_root: bool = True
+    use_compact: bool = True
+    use_lca: bool = True
+
+    def validate(self) -> None:
+        check_choices(self, "loss")
+        for name in ("tau_leaf", "tau_root", "tau_lca"):
+            if getattr(self, name) <= 0:
+                raise InputError(f"config key 'loss.{name}': expected > 0, got {getattr(self, name)}")
+        for name in (
+            "hierarchy_weight",
+            "leaf_weight",
+            "root_weight",
+            "compact_weight",
+            "lca_weight",
+            "norm_weight",
+            "compact_margin",
+            "max_norm",
+            "euclidean_margin",
+        ):
+            if getattr(self, name) < 0:
+                raise InputError(f"config key 'loss.{name}': expected >= 0, got {getattr(self, name)}")
+        if self.lca_triplets < 0:
+            raise InputError(f"config key 'loss.lca_triplets': expected >= 0, got {self.lca_triplets}")
