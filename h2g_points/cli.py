@@ -1,7 +1,8 @@
 """The one command line: ``h2g-points VERB ...``.
 
-Every verb lives next to the code it runs (``h2g_points/<stage>/commands.py``) and registers its
-parser here through ``register(subparsers)``; heavy imports happen inside the handlers so that
+Every verb lives next to the code it runs (``h2g_points/<stage>/commands.py``; ``run`` and ``demo``
+in ``h2g_points/commands.py``) and registers its parser here through ``register(subparsers)``, with
+the shared arguments of :mod:`h2g_points.cli_args`; heavy imports happen inside the handlers so that
 ``--help`` stays fast. Bad input (:class:`~h2g_points.errors.InputError`) becomes one line on stderr
 and exit code 2, without a traceback.
 """
@@ -19,61 +20,11 @@ from h2g_points.errors import InputError, MissingExtraError
 COMMAND_MODULES = (
     "h2g_points.scene.commands",  # sfm, synth
     "h2g_points.supervision.commands",  # supervise
-    "h2g_points.train.commands",  # train, run
+    "h2g_points.train.commands",  # train
     "h2g_points.export.commands",  # export, render-levels, view
     "h2g_points.eval.commands",  # eval
-    "h2g_points.demo",  # demo
+    "h2g_points.commands",  # run, demo (the whole pipeline)
 )
-
-
-def add_config_args(parser: argparse.ArgumentParser) -> None:
-    """``--config FILE`` and ``--set KEY=VALUE``, shared by every verb that runs part of the pipeline."""
-    parser.add_argument(
-        "--config",
-        metavar="FILE",
-        default=None,
-        help="YAML config (a path, or a preset name: default, demo, quick); missing keys keep defaults",
-    )
-    parser.add_argument(
-        "--set",
-        metavar="KEY=VALUE",
-        action="append",
-        default=[],
-        dest="overrides",
-        help="override one config value, e.g. --set grouping.iterations=500 (repeatable)",
-    )
-
-
-def add_scene_args(parser: argparse.ArgumentParser) -> None:
-    """Scene-loading shortcuts for verbs that read a COLMAP scene (they set ``scene.*`` config keys)."""
-    parser.add_argument(
-        "--skip-missing",
-        action="store_true",
-        help="go on without images that the COLMAP model lists but images/ lacks (scene.skip_missing)",
-    )
-    parser.add_argument(
-        "--max-side",
-        type=int,
-        default=None,
-        dest="scene_max_side",
-        metavar="PX",
-        help="resize views so that the longer side is at most PX pixels (scene.max_side)",
-    )
-
-
-def config_from_args(args: argparse.Namespace):
-    from h2g_points.config import apply_num_threads, load_config
-
-    overrides = list(getattr(args, "overrides", None) or [])
-    if getattr(args, "skip_missing", False):
-        overrides.append("scene.skip_missing=true")
-    if getattr(args, "scene_max_side", None) is not None:
-        if args.scene_max_side < 0:
-            raise InputError(f"--max-side: expected a number of pixels >= 0, got {args.scene_max_side}")
-        overrides.append(f"scene.max_side={args.scene_max_side}")
-    cfg = load_config(getattr(args, "config", None), overrides)
-    apply_num_threads(cfg)
-    return cfg
 
 
 class _Parser(argparse.ArgumentParser):

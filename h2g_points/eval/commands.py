@@ -4,7 +4,7 @@ from __future__ import annotations
 
 
 def register(sub) -> None:
-    from h2g_points.cli import add_config_args, add_scene_args
+    from h2g_points.cli_args import add_config_args, add_scene_args
 
     p = sub.add_parser("eval", help="3D Completeness, group recall and 3D point metrics against ground truth")
     p.add_argument("out", metavar="OUT", help="output folder written by 'export'")
@@ -26,7 +26,7 @@ def register(sub) -> None:
 
 
 def _eval(args) -> int:
-    from h2g_points.cli import config_from_args
+    from h2g_points.cli_args import config_from_args
 
     cfg = config_from_args(args)
     from h2g_points.eval.pipeline import evaluate

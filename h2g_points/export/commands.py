@@ -6,7 +6,7 @@ from h2g_points.errors import InputError
 
 
 def register(sub) -> None:
-    from h2g_points.cli import add_config_args, add_scene_args
+    from h2g_points.cli_args import add_config_args, add_scene_args
 
     p = sub.add_parser("export", help="features -> hierarchy of groups -> labelled per-level PLY files")
     p.add_argument("work", metavar="WORK", help="work folder of a trained scene")
@@ -37,7 +37,7 @@ def register(sub) -> None:
 
 
 def _export(args) -> int:
-    from h2g_points.cli import config_from_args
+    from h2g_points.cli_args import config_from_args
 
     cfg = config_from_args(args)
     from h2g_points.export.pipeline import export_work
@@ -51,7 +51,7 @@ def _export(args) -> int:
 
 
 def _render_levels(args) -> int:
-    from h2g_points.cli import config_from_args
+    from h2g_points.cli_args import config_from_args
 
     cfg = config_from_args(args)
     from h2g_points.export.renders import render_levels

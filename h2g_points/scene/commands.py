@@ -19,7 +19,7 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def register(sub) -> None:
-    from h2g_points.cli import add_config_args
+    from h2g_points.cli_args import add_config_args
 
     p = sub.add_parser(
         "sfm",
@@ -68,7 +68,7 @@ def register(sub) -> None:
 
 
 def _sfm(args) -> int:
-    from h2g_points.cli import config_from_args
+    from h2g_points.cli_args import config_from_args
 
     cfg = config_from_args(args)
     from h2g_points.scene.sfm import reconstruct
@@ -93,7 +93,7 @@ def _sfm(args) -> int:
 
 
 def _synth(args) -> int:
-    from h2g_points.cli import config_from_args
+    from h2g_points.cli_args import config_from_args
 
     cfg = config_from_args(args)
     from h2g_points.scene.synth import OracleDamage, make_synthetic_scene

@@ -6,7 +6,7 @@ from pathlib import Path
 
 
 def register(sub) -> None:
-    from h2g_points.cli import add_config_args, add_scene_args
+    from h2g_points.cli_args import add_config_args, add_scene_args
 
     p = sub.add_parser("supervise", help="2D hierarchy supervision per image: proposals, leaves, trees")
     p.add_argument("scene", metavar="SCENE", help="scene folder (images/ and sparse/0/)")
@@ -17,7 +17,7 @@ def register(sub) -> None:
 
 
 def _supervise(args) -> int:
-    from h2g_points.cli import config_from_args
+    from h2g_points.cli_args import config_from_args
 
     cfg = config_from_args(args)
     from h2g_points.supervision.pipeline import supervise_scene

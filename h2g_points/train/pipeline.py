@@ -1,15 +1,15 @@
-"""``h2g-points train`` and ``h2g-points run``: the stages in order, with the resolved config,
-versions and timings written into the work folder."""
+"""``h2g-points train``: both training stages in order, with the resolved config, versions and
+timings written into the work folder (``h2g-points run``, the whole pipeline, is
+:func:`h2g_points.pipeline.run_all`)."""
 
 from __future__ import annotations
 
 import json
 import platform
 import time
-from pathlib import Path
 
 from h2g_points.errors import InputError
-from h2g_points.layout import OutDir, WorkDir
+from h2g_points.layout import WorkDir
 
 
 def versions() -> dict:
@@ -120,31 +120,4 @@ def train(scene_dir, work_dir, cfg, stage: str = "all", resume: bool = False) ->
             }
             work.update_meta(timings={"grouping_s": seconds}, grouping=reports["grouping"])
             _mark_done(work, "grouping", cfg)
-    return reports
-
-
-def run_all(scene_dir, out_dir, cfg, resume: bool = False) -> dict:
-    """Supervision, both training stages, export and per-view renders into ``OUT`` (work: OUT/work)."""
-    from h2g_points.export.pipeline import export_work
-    from h2g_points.export.renders import render_levels
-    from h2g_points.supervision.pipeline import supervise_scene
-
-    scene_dir = Path(scene_dir)
-    out = OutDir(out_dir)
-    work = WorkDir(out.root / "work")
-    timings = {}
-    t0 = time.perf_counter()
-    supervise_scene(scene_dir, work.root, cfg)
-    timings["supervise_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    reports = train(scene_dir, work.root, cfg, stage="all", resume=resume)
-    timings["train_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    export_work(work.root, out.root, cfg)
-    timings["export_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    render_levels(out.root, cfg, views="all")
-    timings["render_levels_s"] = time.perf_counter() - t0
-    work.update_meta(timings=timings)
-    reports["timings"] = timings
     return reports

@@ -1,13 +1,16 @@
-"""The project's main job on an embedded default: ``h2g-points demo [--out DIR] [--quick]``.
+"""The whole pipeline, the top floor of the package: it drives every stage, in the data's order.
 
-A synthetic tabletop scene with a ground-truth hierarchy is generated (no weights, no network),
-then the whole pipeline runs on it with the ``builtin`` proposals and descriptors: supervision,
-the colour stage, the grouping stage, export, per-view level renders and the evaluation protocols.
-``DIR/report.md`` collects the metrics, the timings and pictures (level renders of a few views and
-a viewer screenshot). Every stage is resumable: rerunning the command reuses what is finished.
+- :func:`run_all` (``h2g-points run SCENE --out OUT``): supervision, both training stages, export and
+  the per-view label renders into ``OUT`` (the work folder is ``OUT/work``).
+- :func:`run_demo` (``h2g-points demo [--out DIR] [--quick]``), the project's main job on an embedded
+  default: a synthetic tabletop scene with a ground-truth hierarchy is generated (no weights, no
+  network), then :func:`run_all` runs on it with the ``builtin`` proposals and descriptors, and the
+  evaluation protocols after it. ``DIR/report.md`` collects the metrics, the timings and pictures
+  (level renders of a few views and a viewer screenshot). Every stage is resumable: rerunning the
+  command reuses what is finished. Presets ``demo`` (under 10 minutes on 2 cores) and ``quick``
+  (about two minutes; what CI runs); the scene's size is part of the table below, not of the config.
 
-Presets ``demo`` (under 10 minutes on 2 cores) and ``quick`` (about two
-minutes; what CI runs). The scene's size is part of the preset table below, not of the config.
+The verbs are registered in :mod:`h2g_points.commands`.
 """
 
 from __future__ import annotations
@@ -17,7 +20,37 @@ import shutil
 import time
 from pathlib import Path
 
-from h2g_points.layout import OutDir
+from h2g_points.config import apply_num_threads, load_config
+from h2g_points.layout import OutDir, WorkDir
+
+
+def run_all(scene_dir, out_dir, cfg, resume: bool = False) -> dict:
+    """Supervision, both training stages, export and per-view renders into ``OUT`` (work: OUT/work)."""
+    from h2g_points.export.pipeline import export_work
+    from h2g_points.export.renders import render_levels
+    from h2g_points.supervision.pipeline import supervise_scene
+    from h2g_points.train.pipeline import train
+
+    scene_dir = Path(scene_dir)
+    out = OutDir(out_dir)
+    work = WorkDir(out.root / "work")
+    timings = {}
+    t0 = time.perf_counter()
+    supervise_scene(scene_dir, work.root, cfg)
+    timings["supervise_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    reports = train(scene_dir, work.root, cfg, stage="all", resume=resume)
+    timings["train_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    export_work(work.root, out.root, cfg)
+    timings["export_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    render_levels(out.root, cfg, views="all")
+    timings["render_levels_s"] = time.perf_counter() - t0
+    work.update_meta(timings=timings)
+    reports["timings"] = timings
+    return reports
+
 
 # scene generator settings of each demo variant (views, width, height)
 DEMO_SCENES = {
@@ -28,10 +61,8 @@ DEMO_SCENES = {
 
 def run_demo(out_dir="h2g_demo", quick: bool = False, cfg=None) -> Path:
     """Run the demo into ``out_dir``; returns the path of ``report.md``."""
-    from h2g_points.config import apply_num_threads, load_config
     from h2g_points.eval.pipeline import evaluate
     from h2g_points.scene.synth import make_synthetic_scene
-    from h2g_points.train.pipeline import run_all
 
     variant = "quick" if quick else "demo"
     if cfg is None:
