@@ -1,34 +1,5 @@
-"""Distinct, stable colours for group ids (the same node has the same colour at every level)."""
+"""The group colours' old place: they live in :mod:`h2g_points.utils.palette`."""
 
-from __future__ import annotations
+from h2g_points.utils.palette import UNASSIGNED_RGB, group_colors
 
-import numpy as np
-
-UNASSIGNED_RGB = (128, 128, 128)
-_GOLDEN = 0.6180339887498949
-
-
-def group_colors(ids: np.ndarray) -> np.ndarray:
-    """uint8 [..., 3] RGB for integer node ids (grey for ids < 0).
-
-    Hues step by the golden ratio, so consecutive ids (siblings are numbered consecutively) are far
-    apart on the colour wheel; saturation and value alternate to separate ids whose hues come close.
-    """
-    ids = np.asarray(ids, np.int64)
-    if ids.size > 4096:  # label maps: colour the distinct ids once
-        uniq, inv = np.unique(ids, return_inverse=True)
-        return group_colors(uniq)[inv.reshape(ids.shape)]
-    h = (ids * _GOLDEN + 0.11) % 1.0
-    s = np.where(ids % 2 == 0, 0.85, 0.6)
-    v = np.where((ids // 2) % 2 == 0, 0.95, 0.75)
-    i = np.floor(h * 6.0).astype(np.int64) % 6
-    f = h * 6.0 - np.floor(h * 6.0)
-    p, q, t = v * (1 - s), v * (1 - s * f), v * (1 - s * (1 - f))
-    table = [(v, t, p), (q, v, p), (p, v, t), (p, q, v), (t, p, v), (v, p, q)]
-    rgb = np.zeros(ids.shape + (3,), np.float64)
-    for k, (r, g, b) in enumerate(table):
-        sel = i == k
-        rgb[sel] = np.stack([r[sel], g[sel], b[sel]], axis=-1)
-    out = np.round(rgb * 255).astype(np.uint8)
-    out[ids < 0] = UNASSIGNED_RGB
-    return out
+__all__ = ["UNASSIGNED_RGB", "group_colors"]

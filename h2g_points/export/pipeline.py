@@ -29,9 +29,9 @@ import numpy as np
 
 from h2g_points.errors import InputError
 from h2g_points.export.hierarchy import GroupTree, build_hierarchy, first_levels
-from h2g_points.export.palette import group_colors
 from h2g_points.export.ply import write_points_ply
 from h2g_points.layout import OutDir, WorkDir
+from h2g_points.utils.palette import group_colors
 
 LEVEL_RULES = {
     "eps": (

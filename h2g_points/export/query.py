@@ -206,7 +206,7 @@ def pixel_query(out: str | os.PathLike, view, pixel, *, top_k: int | None = None
     Uses the splats and the grouping field of the work folder that ``OUT/run.json`` names.
     """
     from h2g_points.config import Config
-    from h2g_points.export.renders import render_topk
+    from h2g_points.export.pixel_labels import render_topk
     from h2g_points.layout import WorkDir
     from h2g_points.splats import Splats
 
@@ -240,7 +240,7 @@ def query_rendered_pixel(
     """
     import torch
 
-    from h2g_points.export.renders import vote_labels
+    from h2g_points.export.pixel_labels import vote_labels
 
     h, w = np.asarray(alpha).shape
     try:

@@ -1,4 +1,5 @@
-"""h2g_points.geometry: the Lorentz model of hyperbolic space (:mod:`h2g_points.geometry.lorentz`)."""
+"""h2g_points.geometry: the Lorentz model of hyperbolic space (:mod:`h2g_points.geometry.lorentz`) and
+rotations of 3D space from quaternions (:mod:`h2g_points.geometry.rotation`)."""
 
 from h2g_points.geometry import lorentz
 from h2g_points.geometry.lorentz import (
@@ -18,6 +19,7 @@ from h2g_points.geometry.lorentz import (
     segment_einstein_midpoint,
     to_klein,
 )
+from h2g_points.geometry.rotation import quat_to_rotmat
 
 __all__ = [
     "lorentz",
@@ -34,6 +36,7 @@ __all__ = [
     "pairwise_exterior_angle",
     "pairwise_lca_depth",
     "project",
+    "quat_to_rotmat",
     "segment_einstein_midpoint",
     "to_klein",
 ]

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import torch
 
+from h2g_points.geometry.rotation import quat_to_rotmat
 from h2g_points.render._constants import ALPHA_MAX, ALPHA_MIN, EPS2D, EXTENT_SIGMA, T_MIN, TILE
 
 FOV_CLAMP = 1.3  # the Jacobian's x/z, y/z are clamped to FOV_CLAMP x the half field of view
@@ -81,18 +82,6 @@ def make_camera(cam_from_world, K, width: int, height: int, near: float, dtype: 
         height=int(height),
         near=float(near),
     )
-
-
-def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
-    """quats [N, 4] (w, x, y, z), any norm > 0 -> rotation matrices [N, 3, 3]."""
-    q = quats / torch.linalg.vector_norm(quats, dim=-1, keepdim=True)
-    w, x, y, z = q.unbind(-1)
-    rows = [
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ]  # fmt: skip
-    return torch.stack(rows, dim=-1).reshape(-1, 3, 3)
 
 
 @dataclass

@@ -40,6 +40,7 @@ from h2g_points.supervision.proposals import (
 )
 from h2g_points.supervision.tree import node_depths, node_roots, spectral_tree
 from h2g_points.utils.io import atomic_savez, atomic_write_image, settings_hash
+from h2g_points.utils.palette import GOLDEN, hsv_to_rgb
 
 VERSION = 1
 """Bump when the algorithm changes, so that old caches are recomputed."""
@@ -285,11 +286,6 @@ def supervise_image(
 # previews
 
 
-def _hsv_to_rgb(h: np.ndarray, s: np.ndarray, v: np.ndarray) -> np.ndarray:
-    hsv = np.stack([h * 179.0, s * 255.0, v * 255.0], axis=-1).astype(np.uint8)[None]
-    return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0]
-
-
 def leaf_colours(sup: ImageSupervision) -> tuple[np.ndarray, np.ndarray]:
     """(per-leaf RGB by tree position, per-leaf RGB by root) uint8 [L, 3] each.
 
@@ -304,7 +300,6 @@ def leaf_colours(sup: ImageSupervision) -> tuple[np.ndarray, np.ndarray]:
         if p >= 0:
             kids[p].append(v)
     roots = [v for v in range(sup.n_nodes) if sup.parents[v] < 0]
-    golden = 0.61803398875
     hue = np.zeros(L)
     sat = np.zeros(L)
     root_hue = np.zeros(L)
@@ -316,15 +311,15 @@ def leaf_colours(sup: ImageSupervision) -> tuple[np.ndarray, np.ndarray]:
             if v < L:
                 order.append(v)
             stack.extend(reversed(kids[v]))
-        base = (r_i * golden) % 1.0
+        base = (r_i * GOLDEN) % 1.0
         band = 0.12 if len(order) > 1 else 0.0
         for k, a in enumerate(order):
             t = k / max(len(order) - 1, 1)
             hue[a] = (base + band * (t - 0.5)) % 1.0
             sat[a] = 0.45 + 0.5 * ((k * 0.37) % 1.0)
             root_hue[a] = base
-    by_tree = _hsv_to_rgb(hue, sat, np.full(L, 0.95))
-    by_root = _hsv_to_rgb(root_hue, np.full(L, 0.75), np.full(L, 0.9))
+    by_tree = hsv_to_rgb(hue, sat, 0.95)
+    by_root = hsv_to_rgb(root_hue, 0.75, 0.9)
     return by_tree, by_root
 
 

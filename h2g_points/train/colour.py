@@ -198,10 +198,11 @@ class ColourTrainer:
             new[k].append(p[k].detach()[clone])
         # split: two samples from the Gaussian, scales / 1.6
         if split.any():
+            from h2g_points.geometry.rotation import quat_to_rotmat
+
             idx = torch.nonzero(split).squeeze(1)
             scales = torch.exp(p["log_scales"].detach()[idx])
-            q = F.normalize(p["quats"].detach()[idx], dim=-1)
-            R = _quat_to_rot(q)
+            R = quat_to_rotmat(p["quats"].detach()[idx])
             for _ in range(2):
                 eps = torch.randn(idx.numel(), 3, generator=self.generator) * scales
                 new["means"].append(p["means"].detach()[idx] + (R @ eps[..., None]).squeeze(-1))
@@ -344,18 +345,6 @@ class ColourTrainer:
         self.iterations_run = self.iteration - start
         self.save()
         return self.splats()
-
-
-def _quat_to_rot(q: torch.Tensor) -> torch.Tensor:
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(*q.shape[:-1], 3, 3)  # fmt: skip
 
 
 def train_colour(

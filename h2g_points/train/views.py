@@ -41,15 +41,34 @@ def camera_tensors(view, width: int, height: int, dtype=torch.float32):
 
 
 @torch.no_grad()
-def render_topk(splats, view, top_k: int = 8, width: int | None = None, height: int | None = None):
-    """``ids [H,W,K]`` int64 (-1 padding), ``weights [H,W,K]`` and ``alpha [H,W]`` of one view."""
-    from h2g_points.render import rasterize
+def render_topk(
+    splats, view, top_k: int = 8, width: int | None = None, height: int | None = None, *, camera_dtype=None
+):
+    """``ids [H,W,K]`` int64 (-1 padding), ``weights [H,W,K]`` and ``alpha [H,W]`` (torch) of one view.
+
+    The one place where a view's top-K contributors are rendered (training's ray pools, the grouping
+    field's ray features, the export's label renders and pixel queries). ``width``/``height`` default
+    to the view's size (intrinsics scaled accordingly). The rasteriser reads the camera in float64;
+    ``camera_dtype`` is the dtype the camera is handed over in (default: the splats', as training
+    does; the export hands it over in float64). Without the compiled core the torch reference renders.
+    """
+    from h2g_points.render import core_available, rasterize
 
     width = width or view.width
     height = height or view.height
-    cam, K = camera_tensors(view, width, height, dtype=splats.means.dtype)
+    cam, K = camera_tensors(view, width, height, dtype=camera_dtype or splats.means.dtype)
     ones = torch.ones(len(splats), 1, dtype=splats.means.dtype)
     out = rasterize(
-        splats.means, splats.quats, splats.scales, splats.opacities, ones, cam, K, width, height, top_k=top_k
+        splats.means,
+        splats.quats,
+        splats.scales,
+        splats.opacities,
+        ones,
+        cam,
+        K,
+        int(width),
+        int(height),
+        top_k=top_k,
+        backend="cpp" if core_available() else "torch",
     )
     return out.ids, out.weights, out.alpha
