@@ -1,6 +1,7 @@
 """h2g_points.eval: the paper's evaluation protocols (appendix B) and their inputs.
 
-Pure protocol functions (numpy) first, then the I/O:
+Pure protocol functions (numpy) first, then the I/O; names are imported on first use
+(:mod:`h2g_points.utils.lazy`), as in every stage package:
 
 - :mod:`~h2g_points.eval.completeness`: 3D Completeness (view-wise, level-wise, CTR).
 - :mod:`~h2g_points.eval.recall`: group-recall candidates (recursive HDBSCAN), native and budgeted
@@ -12,74 +13,36 @@ Pure protocol functions (numpy) first, then the I/O:
 - :mod:`~h2g_points.eval.pipeline`: ``evaluate(out, gt, cfg)`` (``h2g-points eval OUT --gt GT``).
 """
 
-from h2g_points.config.eval import EvalConfig
-from h2g_points.eval.completeness import (
-    CompletenessResult,
-    affinity_map,
-    completeness,
-    iou_curve,
-    mean_completeness,
-    threshold_grid,
-)
-from h2g_points.eval.garfield import (
-    EvalCamera,
-    QuerySet,
-    read_query_set,
-    read_query_sets,
-    read_transform,
-    rle_decode,
-    rle_encode,
-    write_query_set,
-)
-from h2g_points.eval.points import point_metrics, read_point_labels, read_points_levels
-from h2g_points.eval.recall import (
-    RecallResult,
-    budget_auc,
-    group_recall,
-    iou_matrix,
-    pool_recall,
-    recursive_hdbscan,
-    view_candidates,
-)
+from h2g_points.utils.lazy import lazy_exports
 
-__all__ = [
-    "CompletenessResult",
-    "EvalCamera",
-    "EvalConfig",
-    "QuerySet",
-    "RecallResult",
-    "affinity_map",
-    "budget_auc",
-    "completeness",
-    "evaluate",
-    "group_recall",
-    "iou_curve",
-    "iou_matrix",
-    "mean_completeness",
-    "point_metrics",
-    "pool_recall",
-    "read_point_labels",
-    "read_points_levels",
-    "read_query_set",
-    "read_query_sets",
-    "read_transform",
-    "recursive_hdbscan",
-    "rle_decode",
-    "rle_encode",
-    "threshold_grid",
-    "view_candidates",
-    "write_garfield_annotations",
-    "write_query_set",
-]
+_EXPORTS = {
+    "EvalConfig": "h2g_points.config.eval",
+    "CompletenessResult": "h2g_points.eval.completeness",
+    "affinity_map": "h2g_points.eval.completeness",
+    "iou_curve": "h2g_points.eval.completeness",
+    "mean_completeness": "h2g_points.eval.completeness",
+    "threshold_grid": "h2g_points.eval.completeness",
+    "EvalCamera": "h2g_points.eval.garfield",
+    "QuerySet": "h2g_points.eval.garfield",
+    "read_query_set": "h2g_points.eval.garfield",
+    "read_query_sets": "h2g_points.eval.garfield",
+    "read_transform": "h2g_points.eval.garfield",
+    "rle_decode": "h2g_points.utils.rle",
+    "rle_encode": "h2g_points.utils.rle",
+    "write_query_set": "h2g_points.eval.garfield",
+    "evaluate": "h2g_points.eval.pipeline",
+    "point_metrics": "h2g_points.eval.points",
+    "read_point_labels": "h2g_points.eval.points",
+    "read_points_levels": "h2g_points.eval.points",
+    "RecallResult": "h2g_points.eval.recall",
+    "budget_auc": "h2g_points.eval.recall",
+    "group_recall": "h2g_points.eval.recall",
+    "iou_matrix": "h2g_points.eval.recall",
+    "pool_recall": "h2g_points.eval.recall",
+    "recursive_hdbscan": "h2g_points.eval.recall",
+    "view_candidates": "h2g_points.eval.recall",
+    "write_garfield_annotations": "h2g_points.eval.synthetic",
+}
 
-
-def __getattr__(name):  # the I/O entry points import the scene and training stages lazily
-    if name == "evaluate":
-        from h2g_points.eval.pipeline import evaluate
-
-        return evaluate
-    if name == "write_garfield_annotations":
-        from h2g_points.eval.synthetic import write_garfield_annotations
-
-        return write_garfield_annotations
-    raise AttributeError(f"module 'h2g_points.eval' has no attribute {name!r}")
+__all__ = sorted(_EXPORTS)
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

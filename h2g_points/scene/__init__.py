@@ -6,13 +6,10 @@ splat initialisation from the sparse points (:func:`init_splats`), synthetic sce
     scene.views[0].K, scene.views[0].cam_from_world, scene.views[0].image
     splats = init_splats(scene, cfg.scene, seed=0)
 
-The names are imported on first use, so that ``h2g_points.config`` (which reads
-:class:`~h2g_points.config.scene.SceneConfig`) and the CLI's ``--help`` stay light.
+The names are imported on first use (:mod:`h2g_points.utils.lazy`), as in every stage package.
 """
 
-from __future__ import annotations
-
-import importlib
+from h2g_points.utils.lazy import lazy_exports
 
 _EXPORTS = {
     "Scene": "h2g_points.scene.colmap",
@@ -26,14 +23,4 @@ _EXPORTS = {
 }
 
 __all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'h2g_points.scene' has no attribute {name!r}")
-    return getattr(importlib.import_module(module), name)
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -5,12 +5,10 @@
     sup = load_supervision(paths[0])   # sup.leaf_labels [H,W], sup.parents, sup.roots, sup.depths
 
 Trees alone: :func:`spectral_tree`, :func:`sparsest_cut_tree`, :func:`dasgupta_cost`
-(:mod:`h2g_points.supervision.tree`). Names are imported on first use so that the config stays light.
+(:mod:`h2g_points.supervision.tree`). Names are imported on first use (:mod:`h2g_points.utils.lazy`), as in every stage package.
 """
 
-from __future__ import annotations
-
-import importlib
+from h2g_points.utils.lazy import lazy_exports
 
 _EXPORTS = {
     "ImageSupervision": "h2g_points.supervision.pipeline",
@@ -31,14 +29,4 @@ _EXPORTS = {
 }
 
 __all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str):
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'h2g_points.supervision' has no attribute {name!r}")
-    return getattr(importlib.import_module(module), name)
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
