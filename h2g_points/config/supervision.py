@@ -79,7 +79,7 @@ class SupervisionConfig:
     tree_mode: TreeMode = "spectral"
     """'spectral' (the paper): per root group, recursive spectral bisection over all its leaves.
     'containment': the proposals' containment forest above the leaves, spectral bisection only among
-    the children of one proposal (see h2g_points.supervision.pipeline.build_forest). Measured on the
+    the children of one proposal (see h2g_points.supervision.build.build_forest). Measured on the
     synthetic tabletop (BENCHMARKS.md, "supervision"; triplet accuracy against the ground-truth
     hierarchy): builtin proposals 0.60 spectral vs 0.59 containment, oracle proposals 0.83 vs 0.87.
     No consistent win with the default builtin sources, so the paper's mode stays the default;

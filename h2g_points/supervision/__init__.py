@@ -11,11 +11,11 @@ Trees alone: :func:`spectral_tree`, :func:`sparsest_cut_tree`, :func:`dasgupta_c
 from h2g_points.utils.lazy import lazy_exports
 
 _EXPORTS = {
-    "ImageSupervision": "h2g_points.supervision.pipeline",
-    "load_supervision": "h2g_points.supervision.pipeline",
-    "supervise_image": "h2g_points.supervision.pipeline",
+    "ImageSupervision": "h2g_points.supervision.format",
+    "load_supervision": "h2g_points.supervision.format",
+    "supervise_image": "h2g_points.supervision.build",
     "supervise_scene": "h2g_points.supervision.pipeline",
-    "build_forest": "h2g_points.supervision.pipeline",
+    "build_forest": "h2g_points.supervision.build",
     "Tree": "h2g_points.supervision.tree",
     "spectral_tree": "h2g_points.supervision.tree",
     "sparsest_cut_tree": "h2g_points.supervision.tree",

@@ -1,0 +1,64 @@
+"""Previews of an image's supervision for a person to look at (``WORK/supervision/preview/<stem>.png``):
+the photo, the leaves coloured by their place in the tree, and coloured by their root."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from h2g_points.supervision.format import ImageSupervision
+from h2g_points.utils.palette import GOLDEN, hsv_to_rgb
+
+
+def leaf_colours(sup: ImageSupervision) -> tuple[np.ndarray, np.ndarray]:
+    """(per-leaf RGB by tree position, per-leaf RGB by root) uint8 [L, 3] each.
+
+    Every tree gets a hue band; its leaves take hues in depth-first order inside the band, so that
+    leaves meeting low in the tree get close colours (as in the paper's overview figure).
+    """
+    L = sup.n_leaves
+    if L == 0:
+        return np.zeros((0, 3), np.uint8), np.zeros((0, 3), np.uint8)
+    kids: list[list[int]] = [[] for _ in range(sup.n_nodes)]
+    for v, p in enumerate(sup.parents.tolist()):
+        if p >= 0:
+            kids[p].append(v)
+    roots = [v for v in range(sup.n_nodes) if sup.parents[v] < 0]
+    hue = np.zeros(L)
+    sat = np.zeros(L)
+    root_hue = np.zeros(L)
+    for r_i, r in enumerate(roots):
+        order = []
+        stack = [r]
+        while stack:
+            v = stack.pop()
+            if v < L:
+                order.append(v)
+            stack.extend(reversed(kids[v]))
+        base = (r_i * GOLDEN) % 1.0
+        band = 0.12 if len(order) > 1 else 0.0
+        for k, a in enumerate(order):
+            t = k / max(len(order) - 1, 1)
+            hue[a] = (base + band * (t - 0.5)) % 1.0
+            sat[a] = 0.45 + 0.5 * ((k * 0.37) % 1.0)
+            root_hue[a] = base
+    by_tree = hsv_to_rgb(hue, sat, 0.95)
+    by_root = hsv_to_rgb(root_hue, 0.75, 0.9)
+    return by_tree, by_root
+
+
+def preview_image(image: np.ndarray, sup: ImageSupervision) -> np.ndarray:
+    """uint8 [H, 3W, 3]: the photo | leaves coloured by tree | leaves coloured by root, edges dark."""
+    lab = sup.leaf_labels
+    by_tree, by_root = leaf_colours(sup)
+    panels = [image]
+    edge = np.zeros(lab.shape, bool)
+    edge[:, 1:] |= lab[:, 1:] != lab[:, :-1]
+    edge[1:, :] |= lab[1:, :] != lab[:-1, :]
+    for col in (by_tree, by_root):
+        p = (0.35 * image).astype(np.uint8)  # unlabeled pixels: the dimmed photo
+        inside = lab >= 0
+        if col.shape[0]:
+            p[inside] = (0.7 * col[lab[inside]] + 0.3 * image[inside]).astype(np.uint8)
+        p[edge] = 20
+        panels.append(p)
+    return np.concatenate(panels, axis=1)
