@@ -190,3 +190,40 @@ def test_bad_affinities_are_input_errors(W, match):
 def test_exact_tree_refuses_large_n():
     with pytest.raises(InputError, match="n <= "):
         sparsest_cut_tree(np.ones((MAX_EXACT_LEAVES + 1, MAX_EXACT_LEAVES + 1)))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_one_tree_type_answers_for_every_stage(seed):
+    """ParentTree against chains walked by hand; the losses' Forest reads the same depths and roots."""
+    import torch
+
+    from h2g_points.train.forest import Forest
+    from h2g_points.trees import ParentTree
+
+    rng = np.random.default_rng(seed)
+    L, inner = 9, 6
+    parents = np.full(L + inner, -1, np.int64)
+    for v in range(L + inner):  # a random forest: every node's parent is a later internal node
+        later = np.arange(max(L, v + 1), L + inner)
+        if later.size and rng.random() < 0.85:
+            parents[v] = rng.choice(later)
+    tree = ParentTree(parents, L)
+    for v in range(L + inner):
+        chain = [v]
+        while parents[chain[-1]] >= 0:
+            chain.append(int(parents[chain[-1]]))
+        assert tree.depths[v] == len(chain) - 1 and tree.roots[v] == chain[-1]
+        row = tree.ancestors([v])[0]
+        assert row[: len(chain)].tolist() == chain[::-1] and (row[len(chain) :] == -1).all()
+        assert tree.leaf_sets()[v].tolist() == [v in _chain(parents, a) for a in range(L)]
+    forest = Forest.from_parents(torch.from_numpy(parents), L)
+    assert forest.depths.tolist() == tree.depths.tolist() and forest.roots.tolist() == tree.roots.tolist()
+    with pytest.raises(InputError, match="cycle"):
+        ParentTree(np.array([1, 2, 1]))
+
+
+def _chain(parents, v):
+    out = [v]
+    while parents[out[-1]] >= 0:
+        out.append(int(parents[out[-1]]))
+    return out

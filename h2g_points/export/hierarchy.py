@@ -40,6 +40,7 @@ import numpy as np
 
 from h2g_points.config.export import ExportConfig
 from h2g_points.errors import InputError
+from h2g_points.trees import ParentTree
 from h2g_points.utils.progress import progress
 
 
@@ -61,7 +62,8 @@ def scale_runs(eps: np.ndarray, k: int) -> list[np.ndarray]:
 
 @dataclass
 class GroupTree:
-    """The tree of groups over N splats. Node 0 is the root (every clustered splat)."""
+    """The tree of groups over N splats, grown by HDBSCAN; node 0 is the root (every clustered splat).
+    Its structure is a :class:`~h2g_points.trees.ParentTree` over ``parent`` (the ancestor table)."""
 
     parent: np.ndarray  # int32 [M], -1 at the root
     depth: np.ndarray  # int32 [M], root 0
@@ -84,17 +86,9 @@ class GroupTree:
 
     def ancestor_table(self) -> np.ndarray:
         """int32 [M, max_depth + 1]: the ancestor of every node at every depth (itself below its depth)."""
-        m, dmax = self.num_nodes, self.max_depth
-        table = np.empty((m, dmax + 1), np.int32)
-        order = np.argsort(self.depth, kind="stable")  # parents come before their children
-        for node in order:
-            d = self.depth[node]
-            if node == 0:
-                table[node, :] = 0
-                continue
-            table[node, :d] = table[self.parent[node], :d]
-            table[node, d:] = node
-        return table
+        table = ParentTree(self.parent).ancestors()
+        own = np.broadcast_to(np.arange(self.num_nodes)[:, None], table.shape)
+        return np.where(table >= 0, table, own).astype(np.int32)
 
     def level_bands(self, levels: int, level_eps: list[float] | None = None) -> list[tuple[float, float]]:
         """(eps_max, eps_min) of the splits that make the nodes of each level (rule 'eps').

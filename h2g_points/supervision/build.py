@@ -16,7 +16,8 @@ from h2g_points.supervision.descriptors import affinity, l2_normalize, leaf_desc
 from h2g_points.supervision.format import ImageSupervision
 from h2g_points.supervision.leaves import LeafSet, ProposalSet, build_leaves
 from h2g_points.supervision.proposals import image_proposals
-from h2g_points.supervision.tree import node_depths, node_roots, spectral_tree
+from h2g_points.supervision.tree import spectral_tree
+from h2g_points.trees import ParentTree
 
 
 def _group_tree(W: np.ndarray, flatten_gap: float) -> tuple[np.ndarray, np.ndarray]:
@@ -147,7 +148,8 @@ def supervise_image(
     if (h, w) != (H, W):
         labels = cv2.resize(labels, (W, H), interpolation=cv2.INTER_NEAREST)
     L = leaves.n_leaves
-    roots = node_roots(parents)[:L] if L else np.zeros(0, np.int64)
+    tree = ParentTree(parents, L)
+    roots = tree.roots[:L]
     stats = {
         "proposals": props.n_masks,
         "leaves": L,
@@ -165,7 +167,7 @@ def supervise_image(
         leaf_labels=labels.astype(np.int32),
         parents=parents.astype(np.int32),
         roots=roots.astype(np.int32),
-        depths=node_depths(parents).astype(np.int32),
+        depths=tree.depths.astype(np.int32),
         heights=heights.astype(np.float32),
         stats=stats,
     )

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from h2g_points.errors import InputError
+from h2g_points.trees import ParentTree
 from h2g_points.utils.io import atomic_savez
 
 
@@ -41,6 +42,11 @@ class ImageSupervision:
     @property
     def n_nodes(self) -> int:
         return int(self.parents.shape[0])
+
+    @property
+    def tree(self) -> ParentTree:
+        """The forest over the leaves (checked: a parent out of range or a cycle is an InputError)."""
+        return ParentTree(self.parents, self.n_leaves)
 
     def ancestors(self, leaf: int) -> list[int]:
         """The leaf-to-root chain (leaf, parent, ..., root)."""

@@ -18,11 +18,8 @@ def leaf_colours(sup: ImageSupervision) -> tuple[np.ndarray, np.ndarray]:
     L = sup.n_leaves
     if L == 0:
         return np.zeros((0, 3), np.uint8), np.zeros((0, 3), np.uint8)
-    kids: list[list[int]] = [[] for _ in range(sup.n_nodes)]
-    for v, p in enumerate(sup.parents.tolist()):
-        if p >= 0:
-            kids[p].append(v)
-    roots = [v for v in range(sup.n_nodes) if sup.parents[v] < 0]
+    kids = sup.tree.children()
+    roots = np.flatnonzero(sup.parents < 0).tolist()
     hue = np.zeros(L)
     sat = np.zeros(L)
     root_hue = np.zeros(L)

@@ -23,6 +23,7 @@ from scipy.linalg import eigh
 from scipy.sparse.csgraph import connected_components
 
 from h2g_points.errors import InputError
+from h2g_points.trees import ParentTree
 
 SYMMETRY_TOL = 1e-6
 """Relative tolerance of the symmetry check on W."""
@@ -34,7 +35,8 @@ MAX_EXACT_LEAVES = 22
 
 @dataclass
 class Tree:
-    """A rooted tree (or forest) over ``n_leaves`` leaves followed by internal nodes."""
+    """A rooted tree (or forest) over ``n_leaves`` leaves followed by internal nodes, with the merge
+    height of every node: a :class:`~h2g_points.trees.ParentTree` (``.structure``) with heights."""
 
     parents: np.ndarray  # int64 [n + I], -1 at roots
     n_leaves: int
@@ -44,61 +46,39 @@ class Tree:
     def n_nodes(self) -> int:
         return int(self.parents.shape[0])
 
+    @property
+    def structure(self) -> ParentTree:
+        return ParentTree(self.parents, self.n_leaves)
+
     def children(self) -> list[list[int]]:
-        kids: list[list[int]] = [[] for _ in range(self.n_nodes)]
-        for v, p in enumerate(self.parents.tolist()):
-            if p >= 0:
-                kids[p].append(v)
-        return kids
+        return self.structure.children()
 
     def depths(self) -> np.ndarray:
         """Depth of every node (roots: 0)."""
-        return node_depths(self.parents)
+        return self.structure.depths
 
     def roots(self) -> np.ndarray:
         """Root of every node."""
-        return node_roots(self.parents)
+        return self.structure.roots
 
     def leaf_sets(self) -> np.ndarray:
         """bool [n_nodes, n_leaves]: which leaves lie under each node."""
-        return leaf_indicator(self.parents, self.n_leaves)
+        return self.structure.leaf_sets()
 
 
 def node_depths(parents: np.ndarray) -> np.ndarray:
-    parents = np.asarray(parents, dtype=np.int64)
-    depth = np.full(parents.shape[0], -1, dtype=np.int64)
-    for v in range(parents.shape[0]):
-        chain = []
-        u = v
-        while u >= 0 and depth[u] < 0:
-            chain.append(u)
-            u = parents[u]
-            if len(chain) > parents.shape[0]:
-                raise ValueError("parents has a cycle")
-        base = -1 if u < 0 else depth[u]
-        for k, w in enumerate(reversed(chain)):
-            depth[w] = base + 1 + k
-    return depth
+    """Depth of every node of a parent array (roots: 0); :class:`~h2g_points.trees.ParentTree`."""
+    return ParentTree(parents).depths
 
 
 def node_roots(parents: np.ndarray) -> np.ndarray:
-    parents = np.asarray(parents, dtype=np.int64)
-    root = np.full(parents.shape[0], -1, dtype=np.int64)
-    for v in np.argsort(node_depths(parents), kind="stable"):
-        p = parents[v]
-        root[v] = v if p < 0 else root[p]
-    return root
+    """Root of every node of a parent array; :class:`~h2g_points.trees.ParentTree`."""
+    return ParentTree(parents).roots
 
 
 def leaf_indicator(parents: np.ndarray, n_leaves: int) -> np.ndarray:
-    parents = np.asarray(parents, dtype=np.int64)
-    x = np.zeros((parents.shape[0], n_leaves), dtype=bool)
-    x[np.arange(n_leaves), np.arange(n_leaves)] = True
-    for v in np.argsort(-node_depths(parents), kind="stable"):  # children before parents
-        p = parents[v]
-        if p >= 0:
-            x[p] |= x[v]
-    return x
+    """bool [N, n_leaves]: which leaves lie under each node; :class:`~h2g_points.trees.ParentTree`."""
+    return ParentTree(parents, n_leaves).leaf_sets()
 
 
 def _check_affinity(W, name: str = "W") -> np.ndarray:

@@ -1,6 +1,6 @@
 """One image's hierarchy forest as the losses and the trainer read it (torch tensors): roots, depths,
 the leaves of every node as one run of a depth-first order, every leaf's ancestor at every depth, and
-the candidate LCA nodes of the triplet sampler."""
+the candidate LCA nodes of the triplet sampler; a torch wrapper of :class:`h2g_points.trees.ParentTree`."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import torch
 from torch import Tensor
 
 from h2g_points.errors import InputError
+from h2g_points.trees import ParentTree
 
 
 @dataclass(frozen=True)
@@ -56,40 +57,9 @@ class Forest:
         N, L = int(par.numel()), int(n_leaves)
         if not 1 <= L <= N:
             raise InputError(f"n_leaves: expected 1..{N} (the length of parents), got {n_leaves}")
-        bad = (par < -1) | (par >= N)
-        if bool(bad.any()):
-            n = int(bad.nonzero()[0, 0])
-            raise InputError(f"parents: expected values in -1..{N - 1}, got parents[{n}] = {int(par[n])}")
-        leafpar = (par >= 0) & (par < L)
-        if bool(leafpar.any()):
-            n = int(leafpar.nonzero()[0, 0])
-            raise InputError(
-                f"parents: leaves 0..{L - 1} cannot have children, got parents[{n}] = {int(par[n])}"
-            )
-        # depths and roots by walking all chains up at once (at most N steps)
-        depths = torch.zeros(N, dtype=torch.int64)
-        roots = torch.arange(N)
-        cur = par.clone()
-        for _ in range(N + 1):
-            up = cur >= 0
-            if not bool(up.any()):
-                break
-            depths += up.long()
-            roots = torch.where(up, cur, roots)
-            cur = torch.where(up, par[cur.clamp_min(0)], cur)
-        else:
-            n = int((cur >= 0).nonzero()[0, 0])
-            raise InputError(f"parents: expected a forest, got a cycle through node {n}")
-        # every leaf's ancestor at every depth
-        dmax = int(depths[:L].max())
-        anc = torch.full((L, dmax + 1), -1, dtype=torch.int64)
-        leaf = torch.arange(L)
-        node = leaf.clone()
-        for k in range(dmax + 1):
-            alive = node >= 0
-            anc[leaf[alive], depths[node[alive]]] = node[alive]
-            if k < dmax:
-                node = torch.where(alive, par[node.clamp_min(0)], node)
+        tree = ParentTree(par.numpy(), L)  # checks the values, the leaves and for cycles
+        depths, roots = torch.from_numpy(tree.depths), torch.from_numpy(tree.roots)
+        anc = torch.from_numpy(tree.ancestors(np.arange(L)))  # every leaf's ancestor at every depth
         # depth-first leaf order: sorting root-to-leaf paths lexicographically makes every subtree's
         # leaves one contiguous run
         keys = anc.numpy()
