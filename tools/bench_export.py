@@ -1,7 +1,7 @@
 """Time ``export`` (features -> tree of groups -> PLY files) on a planted work folder.
 
-    .venv/bin/python tools/bench_export.py                 # 10^5 splats, D=256, writes BENCHMARKS.md "export"
-    .venv/bin/python tools/bench_export.py --n 20000 --no-write
+    python -m tools.bench_export                 # 10^5 splats, D=256, writes BENCHMARKS.md "export"
+    python -m tools.bench_export --n 20000 --no-write
 
 The work folder has splats with planted 3-level tangent features (4 x 4 x 4 groups, 2 % noise
 splats, h2g_points.export.synthetic). Every setting runs ``--repeats`` times; medians are reported
@@ -24,9 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from benchmarks_md import machine_line, update_section  # noqa: E402
+from tools.benchmarks_md import machine_line, update_section
 
 
 def ari(a, b) -> float:
@@ -58,15 +56,17 @@ def run_export(work: Path, out: Path, gt, **settings) -> dict:
 
 
 def fit_time(x: np.ndarray, dim: int) -> float:
+    """Seconds of one HDBSCAN fit as the export runs it (PCA to ``dim`` first, 0: none): the export
+    with a sweep of a single epsilon fits the root once."""
     from h2g_points.config.export import ExportConfig
-    from h2g_points.export.hierarchy import _fit_tree, _reduce
+    from h2g_points.export.hierarchy import build_hierarchy
 
-    cfg = ExportConfig()
+    cfg = ExportConfig(pca_dim=dim, eps_coarse=[], eps_schedule=[0.5], max_cluster_points=max(len(x), 60))
     t = time.perf_counter()
-    every = np.arange(len(x))
-    y = _reduce(x, every, every, dim)
-    _fit_tree(y, cfg)
-    return time.perf_counter() - t
+    tree = build_hierarchy(x, cfg, show_progress=False)
+    seconds = time.perf_counter() - t
+    assert tree.n_hdbscan == 1, tree.n_hdbscan
+    return seconds
 
 
 def main() -> int:
@@ -122,7 +122,7 @@ def main() -> int:
     }
     print(json.dumps(report, indent=2))
     if not args.no_write:
-        cmd = f"python tools/bench_export.py --n {args.n} --dim {args.dim} --repeats {args.repeats}"
+        cmd = f"python -m tools.bench_export --n {args.n} --dim {args.dim} --repeats {args.repeats}"
         lines = [
             "## export",
             "",

@@ -1,8 +1,8 @@
 """Time one evaluation of the hierarchy loss (forward, and forward + backward) at the paper's batch
 size: B = 8192 rays, D = 256, ~50 leaves in a few trees, float32, on the CPU.
 
-    python tools/bench_losses.py                 # prints JSON, updates the "losses" section of BENCHMARKS.md
-    python tools/bench_losses.py --threads 1 2 --repeats 30 --no-write
+    python -m tools.bench_losses                 # prints JSON, updates the "losses" section of BENCHMARKS.md
+    python -m tools.bench_losses --threads 1 2 --repeats 30 --no-write
 
 Each figure is the median of ``--repeats`` timed calls after warm-up calls (teammates share the
 machine, so single timings are noisy); the per-term rows time the loss (forward +
@@ -18,16 +18,13 @@ import os
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchmarks_md import machine_line, update_section  # noqa: E402
-
-from h2g_points.config.train import LossConfig  # noqa: E402
-from h2g_points.geometry import lorentz  # noqa: E402
-from h2g_points.train.losses import Forest, hierarchy_loss  # noqa: E402
+from h2g_points.config.train import LossConfig
+from h2g_points.geometry import lorentz
+from h2g_points.train.losses import Forest, hierarchy_loss
+from tools.benchmarks_md import machine_line, update_section
 
 
 def random_forest(n_leaves: int, n_roots: int, gen: torch.Generator) -> list[int]:
@@ -154,7 +151,7 @@ def main() -> int:
     }
     print(json.dumps(result, indent=2))
     if not args.no_write:
-        cmd = "python tools/bench_losses.py " + " ".join(sys.argv[1:])
+        cmd = "python -m tools.bench_losses " + " ".join(sys.argv[1:])
         lines = [
             "## Hierarchy loss (`hierarchy_loss`)",
             "",

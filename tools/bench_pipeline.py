@@ -2,9 +2,9 @@
 default settings (issue 6's goal: under 15 minutes on 2 cores) and ``h2g-points demo`` / ``demo
 --quick`` (issue 8's goals: under 10 minutes and about 2 minutes).
 
-    python tools/bench_pipeline.py                              # all three, writes the "pipeline" section
-    python tools/bench_pipeline.py --jobs quick --no-write
-    python tools/bench_pipeline.py --jobs tumbler --set num_threads=1
+    python -m tools.bench_pipeline                              # all three, writes the "pipeline" section
+    python -m tools.bench_pipeline --jobs quick --no-write
+    python -m tools.bench_pipeline --jobs tumbler --set num_threads=1
 
 Each job runs in its own process from an empty folder under ``--root`` (default
 /tmp/h2g_bench_pipeline); the per-stage seconds are read from what the job writes
@@ -25,8 +25,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchmarks_md import machine_line, update_section  # noqa: E402
+from tools.benchmarks_md import machine_line, update_section
 
 REPO = Path(__file__).resolve().parent.parent
 TUMBLER = REPO.parent / "shared" / "data" / "tumbler"
@@ -102,7 +101,7 @@ def main() -> int:
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     print(json.dumps({"rows": rows}, indent=1))
     if not args.no_write:
-        cmd = "python tools/bench_pipeline.py " + " ".join(sys.argv[1:])
+        cmd = "python -m tools.bench_pipeline " + " ".join(sys.argv[1:])
         md = [
             "## End to end: `run` on the tumbler scene, `demo`, `demo --quick`",
             "",

@@ -1,7 +1,7 @@
 """Benchmark the splat rasteriser (issue 3): prints JSON and writes the "rasterize" section of BENCHMARKS.md.
 
-    .venv/bin/python tools/bench_rasterize.py            # full run (a few minutes on 2 cores)
-    .venv/bin/python tools/bench_rasterize.py --quick    # fewer repeats
+    python -m tools.bench_rasterize            # full run (a few minutes on 2 cores)
+    python -m tools.bench_rasterize --quick    # fewer repeats
 
 Workloads:
   * standard: 256x256, about 30 contributing splats per pixel (measured and reported), C = 3, 32, 256,
@@ -10,8 +10,6 @@ Workloads:
     loss arithmetic over the [H, W, C] image is timed with it);
   * 800x600 with 1e5 splats (C = 3 and 32; cpp only: the reference would take minutes), and the
     forward-only top-k path (values [N, 1], K = 16) as the grouping stage calls it;
-  * projection of 1e6 splats (the core's project_fwd, and the torch reference's projection), next to a
-    plain memory copy of the same number of bytes (projection streams 80 bytes per splat).
 Times are medians of repeats (min in brackets); the machine is shared, so the load average before and
 after is recorded.
 """
@@ -29,10 +27,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchmarks_md import machine_line, update_section  # noqa: E402
-
-from h2g_points.render import _torch_impl, _wrapper, rasterize  # noqa: E402
+from h2g_points.render import core_available, rasterize
+from tools.benchmarks_md import machine_line, update_section
 
 
 def loadavg() -> list[float]:
@@ -190,50 +186,6 @@ def bench_large(args) -> list[dict]:
     return rows
 
 
-def bench_projection(args) -> list[dict]:
-    n = 1_000_000
-    tensors, cam = scene(n, 800, 600, 1, seed=2, scale=0.01)
-    core = _wrapper.load_core()
-    m, q, s = (t.numpy() for t in tensors[:3])
-    vm, K, w, h = cam
-    rows = []
-    for threads in (1, 2):
-        med, mn = timeit(lambda th=threads: core.project_fwd(m, q, s, vm, K, w, h, 0.01, th), args.repeats)
-        rows.append(
-            dict(
-                workload="project 1e6", backend="cpp", threads=threads, ms=round(med, 2), min_ms=round(mn, 2)
-            )
-        )
-    ref_cam = _torch_impl.make_camera(vm, K, w, h, 0.01, torch.float32)
-    with torch.no_grad():
-        med, mn = with_threads(
-            2, lambda: timeit(lambda: _torch_impl.project(*tensors[:3], ref_cam), args.torch_repeats)
-        )
-    rows.append(
-        dict(workload="project 1e6", backend="torch", threads=2, ms=round(med, 2), min_ms=round(mn, 2))
-    )
-    # memory traffic reference: read 40 and write 40 bytes per splat
-    src = np.ones(n * 10, dtype=np.float32)
-
-    def copy():
-        dst = np.empty_like(src)
-        np.copyto(dst, src)
-
-    med, mn = timeit(copy, args.repeats)
-    rows.append(
-        dict(
-            workload="copy 80 MB (40 MB in, 40 MB out)",
-            backend="numpy",
-            threads=1,
-            ms=round(med, 2),
-            min_ms=round(mn, 2),
-        )
-    )
-    for r in rows:
-        print(json.dumps(r), file=sys.stderr)
-    return rows
-
-
 def markdown(result: dict) -> str:
     std = result["standard"]
     lines = [
@@ -284,15 +236,6 @@ def markdown(result: dict) -> str:
             f"| {r['workload']} | {r['channels']} | {r.get('contributors_per_pixel', '-')} | {r['backend']} "
             f"| {r['threads']} | {r['fwd_ms']} ({r['fwd_min_ms']}) | {fb} |"
         )
-    lines += [
-        "",
-        "Projection (EWA, tile footprints) of 1e6 splats, float32:",
-        "",
-        "| what | threads | ms |",
-        "|---|---|---|",
-    ]
-    for r in result["projection"]:
-        lines.append(f"| {r['workload']} ({r['backend']}) | {r['threads']} | {r['ms']} ({r['min_ms']}) |")
     return "\n".join(lines) + "\n"
 
 
@@ -306,17 +249,17 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.quick:
         args.repeats, args.torch_repeats = 5, 1
-    _wrapper.load_core()
+    if not core_available():
+        raise SystemExit("the rasteriser core is not built: pip install --no-build-isolation -e .")
     os.environ.setdefault("H2G_PROGRESS", "0")
     result = dict(
-        command="python tools/bench_rasterize.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        command="python -m tools.bench_rasterize " + " ".join(argv if argv is not None else sys.argv[1:]),
         machine=machine_line(),
         when=time.strftime("%Y-%m-%d %H:%M"),
         load_before=loadavg(),
     )
     result["standard"] = bench_standard(args)
     result["large"] = bench_large(args)
-    result["projection"] = bench_projection(args)
     result["load_after"] = loadavg()
     print(json.dumps(result, indent=2))
     if not args.no_write:

@@ -1,6 +1,6 @@
 """Time ``sfm`` on the tumbler photos and compare its poses with the shipped COLMAP model.
 
-    .venv/bin/python tools/bench_sfm.py [--repeats 1] [--matcher exhaustive] [--max-side 1600]
+    python -m tools.bench_sfm [--repeats 1] [--matcher exhaustive] [--max-side 1600]
         [--work /tmp/bench_sfm] [--no-write]
 
 Prints JSON and writes the "sfm" section of BENCHMARKS.md. Pose errors are computed after aligning the
@@ -20,8 +20,6 @@ import shutil
 import statistics
 import sys
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 REPO = Path(__file__).resolve().parent.parent
 TUMBLER = REPO.parent / "shared" / "data" / "tumbler"
@@ -63,10 +61,9 @@ def main() -> int:
     args = ap.parse_args()
     os.environ.setdefault("H2G_PROGRESS", "0")
 
-    from benchmarks_md import machine_line, update_section
-
     from h2g_points.scene import load_scene
     from h2g_points.scene.sfm import pose_errors, reconstruct
+    from tools.benchmarks_md import machine_line, update_section
 
     if not (TUMBLER / "sparse" / "0").exists():
         print(f"the tumbler scene is not at {TUMBLER}", file=sys.stderr)
@@ -109,7 +106,7 @@ def main() -> int:
     print(json.dumps(result, indent=2))
     if not args.no_write:
         cmd = (
-            f"`.venv/bin/python tools/bench_sfm.py --repeats {args.repeats} --matcher {args.matcher} "
+            f"`python -m tools.bench_sfm --repeats {args.repeats} --matcher {args.matcher} "
             f"--max-side {args.max_side}`"
         )
         md = [

@@ -1,6 +1,6 @@
 """Recursive spectral bisection vs exact recursive sparsest cut (the paper's appendix C comparison).
 
-    python tools/bench_spectral.py [--sizes 6 8 10 12 14 16] [--graphs 20] [--repeats 3] [--no-write]
+    python -m tools.bench_spectral [--sizes 6 8 10 12 14 16] [--graphs 20] [--repeats 3] [--no-write]
 
 For every number of leaves n, random dense DINO-like affinities W = max(0, cos) of noisy cluster
 centres (2-5 clusters, the seed fixed) are built; both trees are made and their Dasgupta costs
@@ -16,14 +16,11 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchmarks_md import machine_line, update_section  # noqa: E402
-
-from h2g_points.supervision.tree import dasgupta_cost, sparsest_cut_tree, spectral_tree  # noqa: E402
+from h2g_points.supervision.tree import dasgupta_cost, sparsest_cut_tree, spectral_tree
+from tools.benchmarks_md import machine_line, update_section
 
 
 def random_affinity(rng, n: int) -> np.ndarray:
@@ -87,7 +84,7 @@ def main() -> int:
         lines = [
             "## Spectral bisection vs exact recursive sparsest cut",
             "",
-            f"`python tools/bench_spectral.py --sizes {' '.join(map(str, args.sizes))} --graphs {args.graphs} "
+            f"`python -m tools.bench_spectral --sizes {' '.join(map(str, args.sizes))} --graphs {args.graphs} "
             f"--repeats {args.repeats}` on {machine_line()}.",
             "",
             "Random dense affinities W = max(0, cos) of noisy cluster centres (2-5 clusters, 32-d), the "

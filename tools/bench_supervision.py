@@ -1,6 +1,6 @@
 """Seconds per image of the 2D supervision for each source, and its quality on a synthetic scene.
 
-    python tools/bench_supervision.py [--tumbler ../shared/data/tumbler] [--images 12] [--no-write]
+    python -m tools.bench_supervision [--tumbler ../shared/data/tumbler] [--images 12] [--no-write]
 
 1. Tumbler photos (800x600): per-image seconds in this process (median over ``--images`` images,
    each stage separately) for builtin proposals + builtin descriptors, and for SAM / DINO with
@@ -34,12 +34,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchmarks_md import machine_line, update_section  # noqa: E402
-
-from h2g_points.config.supervision import SupervisionConfig  # noqa: E402
-from h2g_points.supervision.pipeline import supervise_image  # noqa: E402
-from h2g_points.supervision.proposals import image_proposals  # noqa: E402
+from h2g_points.config.supervision import SupervisionConfig
+from h2g_points.supervision.pipeline import supervise_image
+from h2g_points.supervision.proposals import image_proposals
+from tools.benchmarks_md import machine_line, update_section
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -266,7 +264,7 @@ def main() -> int:
     L = [
         "## 2D hierarchy supervision",
         "",
-        f"`python tools/bench_supervision.py --images {args.images} --synth-views {args.synth_views}` on {machine_line()}; "
+        f"`python -m tools.bench_supervision --images {args.images} --synth-views {args.synth_views}` on {machine_line()}; "
         f"load average {out['load_average']:.1f} on {os.cpu_count()} cores during the run (other jobs).",
         "",
         f"Per image on the tumbler photos (800x600, the first {len(images)} by name; SAM: 4), in one process, "

@@ -1,7 +1,7 @@
 """Time ``make_synthetic_scene`` for the demo size and the presets' defaults, and measure what the
 scenes hold (sparse points, track lengths, nodes, label agreement of projected points, oracle damage).
 
-    .venv/bin/python tools/bench_synth.py [--repeats 3] [--work /tmp/bench_synth] [--no-write]
+    python -m tools.bench_synth [--repeats 3] [--work /tmp/bench_synth] [--no-write]
 
 Prints JSON and writes the "synth" section of BENCHMARKS.md. Wall and CPU times are medians over the
 repeats; teammates share the 2 cores, so wall times vary with their load (CPU time much less).
@@ -17,8 +17,6 @@ import statistics
 import sys
 import time
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 CASES = [
     ("demo: tabletop 24 views 320x240", dict(preset="tabletop", views=24, size=(320, 240))),
@@ -78,9 +76,8 @@ def main() -> int:
     ap.add_argument("--no-write", action="store_true", help="do not update BENCHMARKS.md")
     args = ap.parse_args()
     os.environ.setdefault("H2G_PROGRESS", "0")
-    from benchmarks_md import machine_line, update_section
-
     from h2g_points.scene.synth import make_synthetic_scene
+    from tools.benchmarks_md import machine_line, update_section
 
     work = Path(args.work)
     results = []
@@ -114,7 +111,7 @@ def main() -> int:
         lines = [
             "## synth: synthetic scenes with ground truth",
             "",
-            f"`.venv/bin/python tools/bench_synth.py --repeats {args.repeats}` on {machine_line()}, "
+            f"`python -m tools.bench_synth --repeats {args.repeats}` on {machine_line()}, "
             f"{time.strftime('%Y-%m-%d')}. Seed 0; medians over {args.repeats} runs; wall time varies with "
             "teammates' load on the shared cores, CPU time (this process, all threads) much less.",
             "",

@@ -2,9 +2,9 @@
 synthetic scene: stage 2 (grouping) iterations per second, stage 1 (colour) wall time, and the peak
 resident memory of each stage (``resource.getrusage``, each stage measured in its own process).
 
-    python tools/bench_train.py                       # both scenes, both stages; writes the "train" section
-    python tools/bench_train.py --scenes synthetic --stages grouping --threads 1 2 --no-write
-    python tools/bench_train.py --reuse-colour        # keep fitted splats from an earlier run
+    python -m tools.bench_train                       # both scenes, both stages; writes the "train" section
+    python -m tools.bench_train --scenes synthetic --stages grouping --threads 1 2 --no-write
+    python -m tools.bench_train --reuse-colour        # keep fitted splats from an earlier run
 
 Work folders live under ``--root`` (default /tmp/h2g_bench_train): the synthetic scene is made there
 with ``h2g-points synth`` and both scenes are supervised there (builtin proposals) when their
@@ -26,8 +26,7 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from benchmarks_md import machine_line, update_section  # noqa: E402
+from tools.benchmarks_md import machine_line, update_section
 
 REPO = Path(__file__).resolve().parent.parent
 TUMBLER = REPO.parent / "shared" / "data" / "tumbler"
@@ -72,7 +71,7 @@ def worker(args) -> dict:
     else:
         from h2g_points.scene import load_scene
         from h2g_points.splats import Splats
-        from h2g_points.train import _kernels
+        from h2g_points.train import core_available
         from h2g_points.train.grouping import GroupingTrainer, build_ray_pools
 
         scene = load_scene(args.scene, cfg.scene)
@@ -105,7 +104,7 @@ def worker(args) -> dict:
             iterations=g.iterations,
             settings=f"D={g.feature_dim}, splat_dim={g.splat_dim or g.feature_dim}, head={g.head}, "
             f"B={g.rays_per_iter}, K={g.top_k}, variant={g.variant}",
-            compiled_kernels=_kernels.core() is not None,
+            compiled_kernels=core_available(),
         )
     rec["peak_rss_mb"] = _peak_rss_mb()
     return rec
@@ -229,7 +228,7 @@ def main() -> int:
         args.threads = args.threads[0]
         print(json.dumps(worker(args)))
         return 0
-    command = "python tools/bench_train.py " + " ".join(sys.argv[1:])
+    command = "python -m tools.bench_train " + " ".join(sys.argv[1:])
     records = []
     for name, (scene, work) in prepare(Path(args.root), args.scenes).items():
         splats = work / "colour" / "splats.npz"

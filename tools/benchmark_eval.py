@@ -1,7 +1,7 @@
 """Speed of the evaluation protocols on a planted view (prints JSON, writes the 'eval' section of
 BENCHMARKS.md).
 
-    python tools/benchmark_eval.py [--size 800x600] [--dim 256] [--repeats 3] [--no-write]
+    python -m tools.benchmark_eval [--size 800x600] [--dim 256] [--repeats 3] [--no-write]
 
 The view is a [H, W, D] tangent map with a planted three-level hierarchy (4 coarse quadrants, each
 split into 2 medium halves, each into 2 fine halves: 28 groups), features 1.0 / 0.3 / 0.08 apart plus
@@ -19,11 +19,8 @@ import os
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def planted_view(h: int, w: int, dim: int, seed: int = 0):
@@ -45,11 +42,10 @@ def planted_view(h: int, w: int, dim: int, seed: int = 0):
 
 
 def main() -> int:
-    from benchmarks_md import machine_line, update_section
-
     from h2g_points.config import Config
     from h2g_points.eval.completeness import affinity_map, completeness, threshold_grid
     from h2g_points.eval.recall import group_recall, view_candidates
+    from tools.benchmarks_md import machine_line, update_section
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--size", default="800x600")
@@ -109,7 +105,7 @@ def main() -> int:
     if not args.no_write:
         md = (
             "## Evaluation protocols (planted view)\n\n"
-            f"`python tools/benchmark_eval.py --size {args.size} --dim {args.dim} --repeats {args.repeats}`"
+            f"`python -m tools.benchmark_eval --size {args.size} --dim {args.dim} --repeats {args.repeats}`"
             f" - {machine_line()}\n\n"
             f"Median of {args.repeats} runs on a shared 2-core machine (teammates' jobs disturb single runs; "
             f"1-minute load average {result['load_average'][0]} at the start, {result['load_average'][1]} at the end).\n\n"

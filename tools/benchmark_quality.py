@@ -1,7 +1,7 @@
 """Quality of the method against its ablations, the Euclidean variant and a 2D-only reference, on
 synthetic scenes with a ground-truth hierarchy (issue 8; the paper's Tables 1-4).
 
-    python tools/benchmark_quality.py --presets tabletop cluttered --seeds 0 1 2 \
+    python -m tools.benchmark_quality --presets tabletop cluttered --seeds 0 1 2 \
         --proposals builtin oracle --root /tmp/h2g_quality
 
 For every (preset, seed) a synthetic scene is generated and the colour stage runs once; for every
@@ -30,8 +30,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 VARIANTS = {
     "full": [],
@@ -458,9 +456,9 @@ def main() -> int:
     }
     print(json.dumps(doc, indent=1))
     if not args.no_write:
-        from benchmarks_md import machine_line, update_section
+        from tools.benchmarks_md import machine_line, update_section
 
-        cmd = "python tools/benchmark_quality.py " + " ".join(sys.argv[1:])
+        cmd = "python -m tools.benchmark_quality " + " ".join(sys.argv[1:])
         md = [
             "## Quality on synthetic scenes (method, ablations, Euclidean variant, 2D reference)",
             "",

@@ -1,6 +1,6 @@
 """Keep BENCHMARKS.md up to date: every benchmark script owns one section between markers.
 
-    from benchmarks_md import update_section   # tools/ is on sys.path when a tool runs
+    from tools.benchmarks_md import update_section   # tools/ is on sys.path when a tool runs
     update_section("rasterize", markdown_text)
 
 The file is locked while it is rewritten (several benchmarks may run at once) and written atomically.

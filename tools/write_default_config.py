@@ -1,7 +1,7 @@
 """Write h2g_points/config/presets/default.yaml from the config dataclasses' defaults (the paper's values).
 
-python tools/write_default_config.py          # rewrite the file
-python tools/write_default_config.py --check  # exit 1 if the file is out of date
+python -m tools.write_default_config          # rewrite the file
+python -m tools.write_default_config --check  # exit 1 if the file is out of date
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ def main() -> int:
     path = PRESET_DIR / "default.yaml"
     if args.check:
         if not path.exists() or path.read_text() != text:
-            print(f"{path} is out of date: run python tools/write_default_config.py", file=sys.stderr)
+            print(f"{path} is out of date: run python -m tools.write_default_config", file=sys.stderr)
             return 1
         return 0
     path.write_text(text)

@@ -19,6 +19,7 @@ _EXPORTS = {
     "hierarchy_loss": "h2g_points.train.losses",
     "euclidean_loss": "h2g_points.train.losses",
     "render_topk": "h2g_points.train.views",
+    "core_available": "h2g_points.train._kernels",
 }
 
 __all__ = sorted(_EXPORTS)

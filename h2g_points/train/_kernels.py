@@ -31,6 +31,11 @@ def core():
     return _CORE
 
 
+def core_available() -> bool:
+    """Whether the compiled grouping kernels can be imported (``H2G_GROUPING_CORE=0`` says no)."""
+    return core() is not None
+
+
 def _kernel(name: str, dtype: torch.dtype):
     """The compiled ``{name}_f32`` / ``{name}_f64`` for ``dtype``, or None (no core, another dtype, or
     a stale build without that kernel)."""
