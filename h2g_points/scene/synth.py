@@ -26,8 +26,8 @@ object of one part has a part node covering the same pixels. The background is t
 every pixel has a label at every level (0 never occurs in the presets) and labels are nested across
 levels.
 
-Rendering is ray casting of trimesh meshes with Embree (:mod:`.synth_render`), independent of the
-project's rasteriser; materials are procedural solid textures in hue families
+Rendering is ray casting of trimesh meshes (:mod:`.synth_render`: Embree where embreex is installed,
+else trimesh's own ray caster, with the same images), independent of the project's rasteriser; materials are procedural solid textures in hue families
 (:mod:`.synth_shapes`), shaded by Lambert's law under one point light with cast shadows. The oracle
 proposals are made by :mod:`.synth_oracle`. Everything is deterministic for a given seed (the
 oracle damage for a given (seed, oracle_seed)); the folder is written under a temporary name and
