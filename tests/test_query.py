@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from h2g_points.config import Config
+from h2g_points.config import load_config
 from h2g_points.errors import InputError
 from h2g_points.export.pipeline import export_work
 from h2g_points.export.query import load_export, pixel_query, query_rendered_pixel
@@ -21,7 +21,9 @@ from h2g_points.splats import Splats
 def exported(tmp_path_factory):
     root = tmp_path_factory.mktemp("query")
     gt = planted_work(root / "work", n=2400, dim=16, scene_dir=root / "scene", splat_scale=0.06, seed=0)
-    export_work(root / "work", root / "out", Config())
+    # planted features carry no supervision pairs (levels by the rule 'eps'); persistence drops the
+    # chance splits of the planted blobs, so that levels follow the planted scales
+    export_work(root / "work", root / "out", load_config(None, ["export.min_persistence=1.5"]))
     return root, gt, load_export(root / "out")
 
 

@@ -31,11 +31,11 @@ from h2g_points.errors import InputError
 from h2g_points.export.hierarchy import GroupTree, build_hierarchy, first_levels
 from h2g_points.export.levels import labels_from_cuts, level_scores, supervision_cuts
 from h2g_points.export.linkage import linkage_tree
-from h2g_points.export.palette import group_colors
 from h2g_points.export.ply import write_points_ply
 from h2g_points.export.propagate import propagate_groups
 from h2g_points.layout import OutDir, WorkDir
 from h2g_points.utils.log import note
+from h2g_points.utils.palette import group_colors
 
 LEVEL_RULES = {
     "eps": (
