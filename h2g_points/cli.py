@@ -14,7 +14,7 @@ import os
 import sys
 
 from h2g_points import __version__
-from h2g_points.errors import InputError, MissingExtraError
+from h2g_points.errors import ExtraImportError, InputError, MissingExtraError
 
 COMMAND_MODULES = (
     "h2g_points.scene.commands",  # sfm, synth
@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         rc = args.func(args)
-    except (InputError, MissingExtraError) as exc:
+    except (InputError, MissingExtraError, ExtraImportError) as exc:
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         print(f"h2g-points: error: {msg}", file=sys.stderr)
         if os.environ.get("H2G_DEBUG"):

@@ -33,3 +33,10 @@ def require(module: str, extra: str, feature: str, package: str | None = None):
     except ImportError as exc:  # pragma: no cover - depends on the environment
         err = MissingExtraError(package or module, extra, feature)
         raise err from exc
+
+
+class ExtraImportError(ImportError):
+    """An optional dependency is installed but cannot be imported (a system library is missing).
+
+    The message is one line: the import error's own message and the package that would fix it.
+    """
