@@ -88,14 +88,14 @@ def _pictures(out: OutDir, cfg) -> dict:
                 row.append(dst.relative_to(out.root).as_posix())
         pics["renders"].append((stem, row))
     try:
-        from h2g_points.export.viewer import take_screenshot
+        from h2g_points.export.viewer import take_screenshots
 
-        for k in range(cfg.export.levels):
-            shot = folder / f"viewer_level_{k}.png"
-            take_screenshot(out.root, shot, level=k, size=(800, 600))
-            pics.setdefault("screenshots", []).append(shot.relative_to(out.root).as_posix())
+        shots = {k: folder / f"viewer_level_{k}.png" for k in range(cfg.export.levels)}
+        # open3d offscreen where it can render, else the CPU splat rasteriser (it says which)
+        pics["renderer"] = take_screenshots(out.root, shots, size=(800, 600))
+        pics["screenshots"] = [p.relative_to(out.root).as_posix() for p in shots.values()]
         pics["screenshot"] = pics["screenshots"][0]
-    except Exception as exc:  # the viewer extra or an offscreen renderer may be missing
+    except Exception as exc:  # a broken export or an unwritable folder: the report says so
         pics["screenshot_error"] = f"{type(exc).__name__}: {exc}".splitlines()[0]
     return pics
 
@@ -143,6 +143,10 @@ def _report(out: OutDir, variant, spec, cfg, reports, metrics, timings, pictures
     lines += ["## Viewer", ""]
     if pictures.get("screenshots"):
         lines += [" ".join(f"![viewer level {k}]({p})" for k, p in enumerate(pictures["screenshots"])), ""]
+        lines += [
+            f"Drawn by the {pictures['renderer']}; `h2g-points view OUT --turntable DIR` draws an orbit.",
+            "",
+        ]
     else:
         lines += [f"(no screenshot: {pictures['screenshot_error']})", ""]
     lines += [

@@ -26,13 +26,34 @@ def register(sub) -> None:
     add_scene_args(p)
     p.set_defaults(func=_render_levels)
 
-    p = sub.add_parser("view", help="open3d viewer of the labelled point cloud (needs the 'viewer' extra)")
+    p = sub.add_parser(
+        "view", help="look at the labelled cloud: open3d window, screenshot or turntable pictures"
+    )
     p.add_argument("out", metavar="OUT", help="output folder written by 'export'")
     p.add_argument("--level", type=int, default=0, metavar="L", help="level shown first (-1: RGB)")
     p.add_argument(
         "--screenshot", metavar="FILE.png", default=None, help="render one picture offscreen and exit"
     )
-    p.add_argument("--size", default="1024x768", metavar="WxH", help="screenshot size")
+    p.add_argument(
+        "--turntable",
+        metavar="DIR",
+        default=None,
+        help="write pictures on an orbit around the scene to DIR/frame_000.png .. and exit",
+    )
+    p.add_argument("--frames", type=int, default=24, metavar="N", help="turntable pictures (default 24)")
+    p.add_argument("--size", default=None, metavar="WxH", help="picture size (1024x768; turntable 640x480)")
+    p.add_argument(
+        "--renderer",
+        choices=["splats", "open3d"],
+        default="splats",
+        help="screenshot renderer: the CPU rasteriser draws the splats (default); open3d draws points "
+        "offscreen (falls back to splats where it cannot)",
+    )
+    p.add_argument(
+        "--show-floaters",
+        action="store_true",
+        help="draw the splats that no training view sees (hidden in pictures by default)",
+    )
     p.set_defaults(func=_view)
 
 
@@ -63,9 +84,19 @@ def _render_levels(args) -> int:
 def _view(args) -> int:
     from h2g_points.export.viewer import view
 
+    size = args.size or ("640x480" if args.turntable else "1024x768")
     try:
-        w, h = (int(v) for v in args.size.lower().split("x"))
+        w, h = (int(v) for v in size.lower().split("x"))
     except ValueError:
-        raise InputError(f"--size: expected WIDTHxHEIGHT such as 1024x768, got {args.size!r}") from None
-    view(args.out, level=args.level, screenshot=args.screenshot, size=(w, h))
+        raise InputError(f"--size: expected WIDTHxHEIGHT such as 1024x768, got {size!r}") from None
+    view(
+        args.out,
+        level=args.level,
+        screenshot=args.screenshot,
+        size=(w, h),
+        turntable_dir=args.turntable,
+        frames=args.frames,
+        renderer=args.renderer,
+        show_floaters=args.show_floaters,
+    )
     return 0

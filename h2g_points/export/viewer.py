@@ -1,6 +1,6 @@
-"""``h2g-points view OUT``: look at the labelled point cloud with open3d (the ``viewer`` extra).
+"""``h2g-points view OUT``: look at the labelled point cloud (open3d window, screenshots, turntables).
 
-Interactive (open3d's legacy visualiser; needs a display, or ``xvfb-run``):
+Interactive (open3d's legacy visualiser, the ``viewer`` extra; needs a display, or ``xvfb-run``):
 
     Up / Page Up      one level up (coarser; above level 0 is the RGB colours)
     Down / Page Down  one level down (finer)
@@ -8,13 +8,18 @@ Interactive (open3d's legacy visualiser; needs a display, or ``xvfb-run``):
     K                 pick a point: a picking window opens, Shift + left click a point, close it with Q;
                       the picked splat's nested groups are highlighted (brighter = finer shared group)
                       and printed
+    G                 print the picked splat's group path from the root of the tree (ids, sizes, levels)
     X                 clear the highlight
     Q / Esc           quit (open3d's own keys, listed with H, still work)
 
-``--screenshot FILE.png`` renders one picture offscreen (``open3d.visualization.rendering.
-OffscreenRenderer``: filament on Vulkan/EGL, no window, no display needed) and exits. The camera is
-the scene's first training view when the scene can be loaded, else a view along the cloud's
-smallest principal axis.
+``--screenshot FILE.png`` renders one picture and exits; ``--turntable DIR`` writes ``--frames``
+pictures on an orbit around the scene. Both draw the splats as Gaussians with the project's own CPU
+rasteriser (:mod:`h2g_points.export.splat_pictures`: no GPU, no display, no open3d), hide floaters
+(``--show-floaters`` shows them), outline the groups and draw a legend. ``--renderer open3d`` draws
+points with open3d's ``OffscreenRenderer`` instead (filament on Vulkan/EGL) and falls back to the
+CPU rasteriser where open3d is missing or cannot render offscreen; one line on stderr says which
+renderer drew the picture. The camera of a screenshot is the training view that sees the most
+splats, fitted to the picture size.
 """
 
 from __future__ import annotations
@@ -27,13 +32,13 @@ from pathlib import Path
 
 import numpy as np
 
-from h2g_points.errors import InputError, require
+from h2g_points.errors import InputError
 from h2g_points.export.palette import group_colors
 from h2g_points.layout import OutDir
 
 # GLFW key codes used by the legacy visualiser's key callbacks
 KEY_UP, KEY_DOWN, KEY_PAGE_UP, KEY_PAGE_DOWN = 265, 264, 266, 267
-KEY_RGB, KEY_PICK, KEY_CLEAR = ord("C"), ord("K"), ord("X")
+KEY_RGB, KEY_PICK, KEY_CLEAR, KEY_PATH = ord("C"), ord("K"), ord("X"), ord("G")
 BACKGROUND = (1.0, 1.0, 1.0)
 
 
@@ -46,6 +51,7 @@ class LabelledCloud:
     labels: np.ndarray  # int32 [M, L]
     level_names: list[str]
     sizes: dict[int, int] = field(default_factory=dict)  # node id -> size
+    splat_index: np.ndarray | None = None  # int32 [M]: row in the work folder's splats.npz
 
     @property
     def num_levels(self) -> int:
@@ -74,6 +80,7 @@ def load_cloud(out: str | os.PathLike) -> LabelledCloud:
         labels=np.stack([v[f"level_{k}"] for k in levels], axis=1).astype(np.int32),
         level_names=names,
         sizes=sizes,
+        splat_index=np.asarray(v["splat_index"], np.int64) if "splat_index" in v else None,
     )
 
 
@@ -98,14 +105,19 @@ def highlight_colors(cloud: LabelledCloud, level: int, picked: int) -> np.ndarra
 
 
 class ViewerState:
-    """What the viewer shows: a level (-1 = RGB) and maybe a picked point. Pure; tested."""
+    """What the viewer shows: a level (-1 = RGB) and maybe a picked point. Pure; tested.
 
-    def __init__(self, cloud: LabelledCloud, level: int = 0):
+    ``out`` (the output folder) lets :meth:`group_path` read the tree of ``OUT/export/``.
+    """
+
+    def __init__(self, cloud: LabelledCloud, level: int = 0, out: str | os.PathLike | None = None):
         if not -1 <= level < cloud.num_levels:
             raise InputError(f"--level: expected -1 (RGB) .. {cloud.num_levels - 1}, got {level}")
         self.cloud = cloud
         self.level = level
         self.picked: int | None = None
+        self.out = out
+        self._export = None
 
     def up(self) -> None:
         self.level = max(-1, self.level - 1)
@@ -138,13 +150,71 @@ class ViewerState:
             parts.append(f"{self.cloud.level_names[k]}: group {g}" + (f" ({size} splats)" if size else ""))
         return f"point {self.picked}: " + "; ".join(parts)
 
+    def group_path(self) -> list[str]:
+        """The picked splat's nodes from the root of the tree down to its deepest one, one per line.
+
+        Each line holds the node id, its size and the levels at which it is the splat's group.
+        Without the tree (no ``out``), the levels' groups alone.
+        """
+        if self.picked is None:
+            return ["no point picked (K picks one)"]
+        row = int(self.picked)
+        labels = self.cloud.labels[row]
+        index = self.cloud.splat_index
+        splat = int(index[row]) if index is not None else row
+        if self._export is None and self.out is not None:
+            from h2g_points.export.query import load_export
+
+            self._export = load_export(self.out)
+        ex = self._export
+        if ex is None:
+            chain = [int(g) for g in labels if g >= 0]
+            chain = list(dict.fromkeys(chain))
+            size = self.cloud.sizes.get
+        else:
+            node = int(ex.leaf[splat])
+            chain = []
+            while node is not None and node >= 0:
+                chain.append(node)
+                node = ex.nodes[node]["parent"]
+            chain.reverse()
+
+            def size(n):
+                return ex.nodes[n]["size"]
+
+        lines = [f"point {row} (splat {splat}): its groups from the root"]
+        if not chain:
+            return lines + ["  unassigned at every level (its feature was not clustered)"]
+        for depth, node in enumerate(chain):
+            at = [k for k in range(self.cloud.num_levels) if labels[k] == node]
+            where = ", ".join(f"level {k} ({self.cloud.level_names[k]})" for k in at)
+            if not where:
+                where = "root" if depth == 0 and ex is not None else "(between levels)"
+            n = size(node)
+            lines.append(f"  {where:<24} group {node}" + ("" if n is None else f": {n} splats"))
+        return lines
+
+
+def print_group_path(state: ViewerState, file=None) -> str:
+    """The ``G`` key: print the picked splat's group path (see :meth:`ViewerState.group_path`)."""
+    text = "\n".join(state.group_path())
+    print(text, file=file or sys.stdout, flush=True)
+    return text
+
 
 # ----------------------------------------------------------------------------------------------
-# open3d
+# pictures: open3d's offscreen renderer, or the CPU rasteriser
+
+RENDERERS = ("splats", "open3d")
+CPU_RENDERER = "CPU splat rasteriser (h2g_points.render.rasterize)"
+OPEN3D_RENDERER = "open3d OffscreenRenderer (filament)"
+_offscreen_failure: list[str] = []  # why open3d cannot render offscreen in this process (tried once)
 
 
-def _o3d():
-    return require("open3d", "viewer", "h2g-points view")
+def _o3d(feature: str = "h2g-points view"):
+    from h2g_points.export.open3d_import import import_open3d
+
+    return import_open3d(feature)
 
 
 def _point_cloud(o3d, xyz: np.ndarray, colors: np.ndarray):
@@ -153,44 +223,140 @@ def _point_cloud(o3d, xyz: np.ndarray, colors: np.ndarray):
     return pc
 
 
-def _scene_camera(out: Path, width: int, height: int):
-    """(K, cam_from_world) of the scene's first training view scaled to width x height, or None."""
+def _point_size(scene, cam) -> float:
+    """open3d point size (pixels) from the median on-screen diameter of the drawn splats (2 sigma)."""
+    m = cam.cam_from_world
+    z = scene.means @ m[2, :3] + m[2, 3]
+    front = z > 1e-6
+    if not front.any():
+        return 3.0
+    sigma = scene.splats.scales.numpy().max(axis=1)[front]
+    px = 4.0 * cam.K[0, 0] * sigma / z[front]
+    return float(np.clip(np.median(px), 3.0, 12.0))
+
+
+def _open3d_images(cloud: LabelledCloud, scene, cam, jobs, point_size: float | None) -> list[np.ndarray]:
+    """One open3d offscreen picture per ``(level, picked)`` job; raises when open3d cannot render."""
+    if _offscreen_failure:
+        raise RuntimeError(_offscreen_failure[0])
+    if not os.environ.get("DISPLAY"):
+        os.environ.setdefault("EGL_PLATFORM", "surfaceless")  # headless EGL, if filament falls back to it
+    o3d = _o3d("h2g-points view --screenshot")
+    rendering = o3d.visualization.rendering
     try:
-        from h2g_points.scene import load_scene
+        renderer = rendering.OffscreenRenderer(cam.width, cam.height)  # 'Failed to load vulkan library!'
+    except (RuntimeError, OSError) as exc:
+        _offscreen_failure.append(f"{type(exc).__name__}: {exc}".splitlines()[0])
+        raise
+    material = rendering.MaterialRecord()
+    material.shader = "defaultUnlit"
+    material.point_size = float(point_size or _point_size(scene, cam))
+    renderer.scene.view.set_post_processing(False)  # no tone mapping: colours as written
+    renderer.scene.set_background([*BACKGROUND, 1.0])
+    renderer.setup_camera(cam.K, cam.cam_from_world, cam.width, cam.height)
+    xyz = cloud.xyz[scene.keep]
+    images = []
+    for level, picked in jobs:
+        state = ViewerState(cloud, level)
+        state.pick(picked)
+        renderer.scene.clear_geometry()
+        renderer.scene.add_geometry("cloud", _point_cloud(o3d, xyz, state.colors()[scene.keep]), material)
+        image = np.asarray(renderer.render_to_image())
+        if image.ndim != 3 or image.shape[:2] != (cam.height, cam.width):
+            raise OSError(f"open3d's offscreen renderer returned an image of shape {image.shape}")
+        images.append(np.ascontiguousarray(image[..., :3]))
+    del renderer
+    return images
 
-        scene_dir, _ = OutDir(out).read_binding()
-        scene = load_scene(scene_dir, None)
-        views = list(scene.train_views) or list(scene.views)
-    except (ImportError, InputError, OSError):  # no scene module / scene moved: use the cloud's axes
-        return None
-    if not views:
-        return None
-    v = views[0]
-    K = np.array(v.K, np.float64).copy()
-    K[0] *= width / v.width
-    K[1] *= height / v.height
-    K[2] = (0.0, 0.0, 1.0)
-    return K, np.asarray(v.cam_from_world, np.float64)
+
+def _finish_open3d(image: np.ndarray, scene, level: int, sizes: dict, picked: bool) -> np.ndarray:
+    """Outlines and the legend on an open3d picture: pixels are mapped back to groups by their colour."""
+    from h2g_points.export import splat_pictures as sp
+
+    labels = np.full(image.shape[:2], -1, np.int64)
+    if level >= 0 and not picked:
+        groups = np.unique(scene.labels[:, level])
+        colours = group_colors(groups).astype(np.int16)
+        px = image.reshape(-1, 3).astype(np.int16)
+        for g, c in zip(groups, colours):  # exact palette colours (unlit, no tone mapping); edges blend
+            hit = (np.abs(px - c).max(axis=1) <= 3).reshape(labels.shape)
+            labels[hit] = g
+        fg = labels >= 0
+        lines = sp.boundaries(labels, fg, silhouettes=False)
+        image = np.where(lines[..., None], np.round(image * sp.OUTLINE), image).astype(np.uint8)
+    note = f"{scene.hidden} floaters hidden" if scene.hidden else None
+    legend = sp.legend_for(labels, level, scene.level_names, scene.labels, sizes, note)
+    return sp.draw_legend(image, *legend)
 
 
-def _axis_camera(xyz: np.ndarray, width: int, height: int):
-    """A pinhole camera looking at the cloud along its smallest principal axis, fitting it in view."""
-    centre = np.median(xyz, axis=0).astype(np.float64)
-    x = xyz.astype(np.float64) - centre
-    _, _, vt = np.linalg.svd(x[:: max(1, len(x) // 20000)], full_matrices=False)
-    right, down, forward = vt[0], -vt[1], vt[2]
-    if np.linalg.det(np.stack([right, down, forward])) < 0:
-        forward = -forward
-    R = np.stack([right, down, forward])  # rows: camera axes in world
-    half = np.percentile(np.abs(x @ R[:2].T), 99, axis=0).max() + 1e-9
-    f = 0.5 * min(width, height) / np.tan(np.radians(25.0))
-    dist = half * f / (0.45 * min(width, height)) + np.percentile(x @ forward, 99)
-    eye = centre - forward * dist
-    cam_from_world = np.eye(4)
-    cam_from_world[:3, :3] = R
-    cam_from_world[:3, 3] = -R @ eye
-    K = np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
-    return K, cam_from_world
+def _check_size(size: tuple[int, int]) -> tuple[int, int]:
+    width, height = size
+    if width < 16 or height < 16 or width > 8192 or height > 8192:
+        raise InputError(f"--size: expected 16..8192 pixels per side, got {width}x{height}")
+    return int(width), int(height)
+
+
+def take_screenshots(
+    out: str | os.PathLike,
+    paths: dict[int, str | os.PathLike],
+    *,
+    size: tuple[int, int] = (1024, 768),
+    point_size: float | None = None,
+    picked: int | None = None,
+    renderer: str = "splats",
+    show_floaters: bool = False,
+) -> str:
+    """Write one picture per level (``{level: path.png}``, -1: RGB), each atomically; returns the renderer.
+
+    ``renderer``: ``splats`` (the CPU rasteriser draws the splats as Gaussians) or ``open3d`` (open3d's
+    offscreen renderer draws them as points; where open3d is missing or cannot render offscreen, the
+    CPU rasteriser draws the picture instead). One line on stderr names the renderer used (and why
+    open3d was not).
+    """
+    from h2g_points.export import splat_pictures as sp
+    from h2g_points.utils.io import atomic_write_image
+
+    if renderer not in RENDERERS:
+        raise InputError(f"--renderer: expected one of {', '.join(RENDERERS)}, got {renderer!r}")
+    paths = {int(k): Path(p) for k, p in paths.items()}
+    for p in paths.values():
+        if p.suffix.lower() != ".png":
+            raise InputError(f"--screenshot {p}: expected a .png file name")
+    width, height = _check_size(size)
+    cloud = load_cloud(out)
+    for level in paths:
+        ViewerState(cloud, level)  # validates the level
+    if picked is not None and not 0 <= picked < len(cloud.xyz):
+        raise InputError(f"picked point: expected 0..{len(cloud.xyz) - 1}, got {picked}")
+    scene = sp.load_splat_scene(out, cloud, show_floaters=show_floaters)
+    cam = sp.best_training_camera(scene, width, height) or sp.orbit_cameras(scene, 1, width, height)[0]
+    images, used, why = None, CPU_RENDERER, ""
+    if renderer == "open3d":
+        from h2g_points.errors import ExtraImportError, MissingExtraError
+
+        try:
+            jobs = [(level, picked) for level in paths]
+            raw = _open3d_images(cloud, scene, cam, jobs, point_size)
+            images = [
+                _finish_open3d(img, scene, level, cloud.sizes, picked is not None)
+                for img, level in zip(raw, paths)
+            ]
+            used = OPEN3D_RENDERER
+        except (MissingExtraError, ExtraImportError, RuntimeError, OSError) as exc:
+            reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            why = f"; open3d cannot render offscreen: {reason}"
+    if images is None:
+        frame = sp.render_frame(scene, cam)
+        chosen = None if picked is None else cloud.labels[picked]
+        images = [
+            sp.draw_picture(scene, cam, level, frame=frame, sizes=cloud.sizes, picked_labels=chosen)
+            for level in paths
+        ]
+    shown = f", {scene.hidden} of {scene.total} splats hidden as floaters" if scene.hidden else ""
+    print(f"h2g-points view: renderer: {used}{why}{shown}", file=sys.stderr, flush=True)
+    for img, p in zip(images, paths.values()):
+        atomic_write_image(p, img)
+    return used
 
 
 def take_screenshot(
@@ -199,54 +365,69 @@ def take_screenshot(
     *,
     level: int = 0,
     size: tuple[int, int] = (1024, 768),
-    point_size: float = 3.0,
+    point_size: float | None = None,
     picked: int | None = None,
+    renderer: str = "splats",
+    show_floaters: bool = False,
 ) -> Path:
-    """Render the cloud coloured by ``level`` (-1: RGB) offscreen and write ``path`` (PNG) atomically."""
-    from h2g_points.utils.io import atomic_write_image
+    """One picture of the cloud coloured by ``level`` (-1: RGB), written to ``path`` (PNG) atomically."""
+    take_screenshots(
+        out,
+        {level: path},
+        size=size,
+        point_size=point_size,
+        picked=picked,
+        renderer=renderer,
+        show_floaters=show_floaters,
+    )
+    return Path(path)
 
-    path = Path(path)
-    if path.suffix.lower() != ".png":
-        raise InputError(f"--screenshot {path}: expected a .png file name")
-    width, height = size
-    if width < 16 or height < 16 or width > 8192 or height > 8192:
-        raise InputError(f"--size: expected 16..8192 pixels per side, got {width}x{height}")
+
+def turntable(
+    out: str | os.PathLike,
+    folder: str | os.PathLike,
+    *,
+    level: int = 0,
+    frames: int = 24,
+    size: tuple[int, int] = (640, 480),
+    show_floaters: bool = False,
+) -> list[Path]:
+    """``folder/frame_000.png`` ..: ``frames`` pictures around the scene, drawn by the CPU rasteriser."""
+    from h2g_points.export import splat_pictures as sp
+
+    width, height = _check_size(size)
+    if not 1 <= frames <= 3600:
+        raise InputError(f"--frames: expected 1..3600 frames, got {frames}")
+    if Path(folder).exists() and not Path(folder).is_dir():
+        raise InputError(f"--turntable {folder}: expected a folder, found a file")
     cloud = load_cloud(out)
-    state = ViewerState(cloud, level)
-    state.pick(picked)
-    if not os.environ.get("DISPLAY"):
-        os.environ.setdefault("EGL_PLATFORM", "surfaceless")  # headless EGL, if filament falls back to it
-    o3d = _o3d()
-    rendering = o3d.visualization.rendering
-    renderer = rendering.OffscreenRenderer(width, height)
-    material = rendering.MaterialRecord()
-    material.shader = "defaultUnlit"
-    material.point_size = float(point_size)
-    renderer.scene.view.set_post_processing(False)  # no tone mapping: colours as written
-    renderer.scene.set_background([*BACKGROUND, 1.0])
-    renderer.scene.add_geometry("cloud", _point_cloud(o3d, cloud.xyz, state.colors()), material)
-    cam = _scene_camera(Path(out), width, height) or _axis_camera(cloud.xyz, width, height)
-    renderer.setup_camera(cam[0], cam[1], width, height)
-    image = np.asarray(renderer.render_to_image())
-    del renderer
-    if image.ndim != 3 or image.shape[:2] != (height, width):
-        raise OSError(f"open3d's offscreen renderer returned an image of shape {image.shape}")
-    return atomic_write_image(path, np.ascontiguousarray(image[..., :3]))
+    ViewerState(cloud, level)  # validates the level
+    scene = sp.load_splat_scene(out, cloud, show_floaters=show_floaters)
+    shown = f", {scene.hidden} of {scene.total} splats hidden as floaters" if scene.hidden else ""
+    print(f"h2g-points view: renderer: {CPU_RENDERER}{shown}", file=sys.stderr, flush=True)
+    return sp.write_turntable(
+        scene, folder, frames=frames, level=level, size=(width, height), sizes=cloud.sizes
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# the interactive window
 
 
 def interactive(out: str | os.PathLike, level: int = 0, *, script: list[str] | None = None) -> ViewerState:
     """The legacy open3d window with the keys of the module doc.
 
-    ``script`` (tests): actions ('up', 'down', 'rgb', 'pick:<i>', 'clear') run one per frame, then the
-    window closes by itself.
+    ``script`` (tests): actions ('up', 'down', 'rgb', 'pick:<i>', 'path', 'clear') run one per frame,
+    then the window closes by itself.
     """
     o3d = _o3d()
     cloud = load_cloud(out)
-    state = ViewerState(cloud, level)
+    state = ViewerState(cloud, level, out=out)
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         # open3d would fall back to an invisible EGL window and return at once
         raise InputError(
-            "h2g-points view: no display (DISPLAY is not set); use --screenshot FILE.png or run under xvfb-run -a"
+            "h2g-points view: no display (DISPLAY is not set); use --screenshot FILE.png, "
+            "--turntable DIR or run under xvfb-run -a"
         )
     pc = _point_cloud(o3d, cloud.xyz, state.colors())
     camera = None
@@ -280,6 +461,10 @@ def interactive(out: str | os.PathLike, level: int = 0, *, script: list[str] | N
             v.close()
             return False
 
+        def path(v):
+            print_group_path(state)
+            return False
+
         for key, fn in (
             (KEY_UP, state.up),
             (KEY_PAGE_UP, state.up),
@@ -290,6 +475,7 @@ def interactive(out: str | os.PathLike, level: int = 0, *, script: list[str] | N
         ):
             vis.register_key_callback(key, act(fn))
         vis.register_key_callback(KEY_PICK, pick)
+        vis.register_key_callback(KEY_PATH, path)
         if script is not None:
             steps = list(script)
 
@@ -300,6 +486,8 @@ def interactive(out: str | os.PathLike, level: int = 0, *, script: list[str] | N
                 step = steps.pop(0)
                 if step.startswith("pick:"):
                     state.pick(int(step[5:]))
+                elif step == "path":
+                    return path(v)
                 else:
                     {"up": state.up, "down": state.down, "rgb": state.rgb, "clear": lambda: state.pick(None)}[
                         step
@@ -322,7 +510,7 @@ def interactive(out: str | os.PathLike, level: int = 0, *, script: list[str] | N
         if picked:
             state.pick(int(picked[-1]))
             pc.colors = o3d.utility.Vector3dVector(state.colors().astype(np.float64) / 255.0)
-            print(state.describe_pick())
+            print(state.describe_pick() + "  (G: its group path from the root)")
 
 
 def view(
@@ -330,11 +518,26 @@ def view(
     level: int = 0,
     screenshot: str | os.PathLike | None = None,
     size: tuple[int, int] = (1024, 768),
+    *,
+    turntable_dir: str | os.PathLike | None = None,
+    frames: int = 24,
+    renderer: str = "splats",
+    show_floaters: bool = False,
 ) -> None:
-    """The ``view`` verb: a screenshot file, or the interactive window."""
-    _o3d()  # name the extra before anything else
+    """The ``view`` verb: a screenshot file, a turntable folder, or the interactive window."""
+    if screenshot is not None and turntable_dir is not None:
+        raise InputError("--screenshot and --turntable: expected one of them, got both")
+    if turntable_dir is not None:
+        paths = turntable(
+            out, turntable_dir, level=level, frames=frames, size=size, show_floaters=show_floaters
+        )
+        print(f"wrote {len(paths)} frames to {Path(turntable_dir)}")
+        return
     if screenshot is not None:
-        path = take_screenshot(out, screenshot, level=level, size=size)
+        path = take_screenshot(
+            out, screenshot, level=level, size=size, renderer=renderer, show_floaters=show_floaters
+        )
         print(f"wrote {path}")
         return
+    _o3d()  # the window needs open3d: name the missing extra or library before anything else
     interactive(out, level)
