@@ -38,6 +38,13 @@ def test_demo_writes_the_report_and_the_files(demo):
     assert sum(p.startswith("frame_") for p in pictures) >= 3, pictures
     links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report)
     assert len(links) >= 6 and all((demo / link).exists() for link in links), links
+    # the viewer's pictures need no GPU: the CPU rasteriser draws solid surfaces (the room fills them)
+    import cv2
+
+    assert "Drawn by the CPU splat rasteriser" in report
+    for k in range(3):
+        img = cv2.imread(str(demo / "report" / f"viewer_level_{k}.png"))
+        assert img.shape == (600, 800, 3) and (img != 255).any(axis=2).mean() > 0.9  # measured 0.999
 
 
 def test_demo_levels_are_nested_and_learned(demo):

@@ -344,7 +344,10 @@ def take_screenshots(
             used = OPEN3D_RENDERER
         except (MissingExtraError, ExtraImportError, RuntimeError, OSError) as exc:
             reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            why = f"; open3d cannot render offscreen: {reason}"
+            if isinstance(exc, (MissingExtraError, ExtraImportError)):
+                why = f"; open3d not used: {reason}"
+            else:
+                why = f"; open3d cannot render offscreen: {reason}"
     if images is None:
         frame = sp.render_frame(scene, cam)
         chosen = None if picked is None else cloud.labels[picked]
