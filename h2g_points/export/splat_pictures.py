@@ -52,7 +52,7 @@ MIN_ALPHA = 0.5  # pixels with less rendered alpha are background
 BACKGROUND = (255, 255, 255)
 OUTLINE = 0.35  # brightness factor of pixels on a group boundary / silhouette
 CREASE = 0.7  # ... on a depth step inside one group
-AMBIENT = 0.55  # shade = AMBIENT + (1 - AMBIENT) * max(0, n . light)
+AMBIENT = 0.5  # shade = AMBIENT + (1 - AMBIENT) * ((1 + n . light) / 2)^2 ("wrapped" Lambert: no flat black)
 LIGHT = np.array([-0.35, -0.55, -1.0]) / np.linalg.norm(
     [-0.35, -0.55, -1.0]
 )  # camera axes, towards the light
@@ -393,12 +393,17 @@ def render_frame(scene: SplatScene, cam: PictureCamera, *, top_k: int = TOP_K) -
 
 
 def shading(frame: Frame) -> np.ndarray:
-    """float64 [H, W]: Lambert shading from the normals of the depth map (1 where undefined)."""
+    """float64 [H, W]: wrapped Lambert shading from the normals of the smoothed depth map (1 where undefined).
+
+    The depth is the contributors' centre depths, smoothed over about 1 % of the picture's shorter
+    side within each finest-level group: the splats' own orientations are too noisy to shade with
+    (tried: the depth where each ray meets its contributors' planes).
+    """
     h, w = frame.depth.shape
     kinv = np.linalg.inv(frame.camera.K)
     u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
     rays = np.stack([u, v, np.ones_like(u)], axis=-1) @ kinv.T
-    depth = _smooth_depth(frame.depth, max(1, min(h, w) // 200))
+    depth = _smooth_depth(frame.depth, max(1, min(h, w) // 100), frame.labels[..., -1])
     pts = rays * depth[..., None]
     dy, dx = np.gradient(pts, axis=(0, 1))
     n = np.cross(dx, dy)
@@ -406,21 +411,29 @@ def shading(frame: Frame) -> np.ndarray:
     with np.errstate(invalid="ignore", divide="ignore"):
         n = n / norm[..., None]
         n = np.where((n[..., 2] > 0)[..., None], -n, n)  # face the camera
-        lam = np.clip(n @ LIGHT, 0.0, 1.0)
+        lam = ((1.0 + n @ LIGHT) / 2.0) ** 2
     s = AMBIENT + (1.0 - AMBIENT) * lam
     return np.where(np.isfinite(s), s, 1.0)
 
 
-def _smooth_depth(depth: np.ndarray, radius: int) -> np.ndarray:
-    """The depth map averaged over a (2r+1)^2 box of its finite pixels, so that normals are less noisy."""
+def _smooth_depth(depth: np.ndarray, radius: int, regions: np.ndarray | None = None) -> np.ndarray:
+    """The depth map averaged over a (2r+1)^2 box of its finite pixels, so that normals are less noisy.
+
+    With ``regions`` (int [H, W]) a pixel averages only pixels of its own region (no halos where one
+    group stands in front of another).
+    """
     from scipy.ndimage import uniform_filter
 
     finite = np.isfinite(depth)
     size = 2 * radius + 1
-    acc = uniform_filter(np.where(finite, depth, 0.0), size, mode="constant")
-    cnt = uniform_filter(finite.astype(np.float64), size, mode="constant")
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(finite, acc / cnt, np.nan)
+    out = np.full(depth.shape, np.nan)
+    parts = [finite] if regions is None else [finite & (regions == r) for r in np.unique(regions[finite])]
+    for part in parts:
+        acc = uniform_filter(np.where(part, depth, 0.0), size, mode="constant")
+        cnt = uniform_filter(part.astype(np.float64), size, mode="constant")
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[part] = (acc / cnt)[part]
+    return out
 
 
 def boundaries(labels: np.ndarray, foreground: np.ndarray, silhouettes: bool = True) -> np.ndarray:
