@@ -143,10 +143,8 @@ def _report(out: OutDir, variant, spec, cfg, reports, metrics, timings, pictures
     lines += ["## Viewer", ""]
     if pictures.get("screenshots"):
         lines += [" ".join(f"![viewer level {k}]({p})" for k, p in enumerate(pictures["screenshots"])), ""]
-        lines += [
-            f"Drawn by the {pictures['renderer']}; `h2g-points view OUT --turntable DIR` draws an orbit.",
-            "",
-        ]
+        spin = f"h2g-points view {out.root} --turntable {out.root / 'turntable'}"
+        lines += [f"Drawn by the {pictures['renderer']}; `{spin}` draws 24 pictures on an orbit.", ""]
     else:
         lines += [f"(no screenshot: {pictures['screenshot_error']})", ""]
     lines += [
