@@ -152,5 +152,7 @@ def test_choice_fields_list_their_choices_in_one_line():
         InputError, match=r"'supervision.builtin_strategies\[1\]': expected one of 'boundary'"
     ):
         load_config(overrides=["supervision.builtin_strategies=[boundary, colour]"])
-    with pytest.raises(InputError, match="'export.level_rule': expected one of 'supervision', 'eps', 'depth', got 'height'"):
+    with pytest.raises(
+        InputError, match="'export.level_rule': expected one of 'supervision', 'eps', 'depth', got 'height'"
+    ):
         ExportConfig(level_rule="height").validate()  # a section built in code is checked by validate()
