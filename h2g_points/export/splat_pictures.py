@@ -39,8 +39,8 @@ from pathlib import Path
 import numpy as np
 
 from h2g_points.errors import InputError
-from h2g_points.utils.palette import group_colors
 from h2g_points.layout import OutDir
+from h2g_points.utils.palette import group_colors
 
 MIN_OPACITY = 0.05  # splats fainter than this are floaters
 MIN_VIEW_WEIGHT = 0.05  # ... and those that no training view gives this much weight in some pixel

@@ -33,8 +33,8 @@ from pathlib import Path
 import numpy as np
 
 from h2g_points.errors import InputError
-from h2g_points.export.palette import group_colors
 from h2g_points.layout import OutDir
+from h2g_points.utils.palette import group_colors
 
 # GLFW key codes used by the legacy visualiser's key callbacks
 KEY_UP, KEY_DOWN, KEY_PAGE_UP, KEY_PAGE_DOWN = 265, 264, 266, 267
