@@ -49,12 +49,16 @@ class ExportConfig:
     level_names: list[str] = field(default_factory=lambda: list(DEFAULT_LEVEL_NAMES))
     """Names of the levels; when their count differs from 'levels': coarse, medium_1.., fine."""
     level_rule: Literal["supervision", "eps", "depth"] = "supervision"
-    """How levels cut the tree: 'supervision' (level k is the cut whose groups best match the nodes at
-    relative depth k/(L-1) of the training views' 2D forests, seen through the splats:
+    """How levels cut the tree: 'supervision' (a group stays whole at level k when the training views'
+    2D forests hold its parts together at relative depth k/(L-1), seen through the splats:
     :mod:`h2g_points.export.levels`), 'eps' (by the epsilon or height that made each node, in bands
     separated by the largest jumps in scale) or 'depth' (level k = depth k+1). Without the
     supervision pairs in features.npz (features trained before they were written), 'supervision'
     falls back to 'eps' and says so."""
+    level_together: float = 0.5
+    """Rule 'supervision': the fraction of pixel pairs across a group's children that the 2D forests
+    must hold together at a level for the group to stay whole there (0.3 / 0.5 / 0.7 on the
+    synthetic tabletop: docs/METHOD.md)."""
     level_eps: list[float] = field(default_factory=list)
     """Rule 'eps': the lowest epsilon of each level's band, one per level, coarse to fine ([]: automatic)."""
     eps_coarse: list[float] = field(default_factory=lambda: list(EPS_COARSE))
@@ -142,6 +146,10 @@ class ExportConfig:
             )
         if self.pca_dim < 0:
             raise InputError(f"config key 'export.pca_dim': expected >= 0 (0: no PCA), got {self.pca_dim}")
+        if not 0.0 <= self.level_together <= 1.0:
+            raise InputError(
+                f"config key 'export.level_together': expected a value in [0, 1], got {self.level_together}"
+            )
         if not self.min_persistence >= 1.0:
             raise InputError(
                 f"config key 'export.min_persistence': expected >= 1, got {self.min_persistence}"

@@ -1,21 +1,24 @@
-"""Named levels cut where the 2D supervision puts its levels (``export.level_rule: supervision``).
+"""Named levels cut where the 2D supervision keeps regions together (``export.level_rule: supervision``).
 
 Each training view's supervision is a forest over its leaves (roots: the coarsest regions of the
-view, leaves: the finest). Seen through the splats (the (splat, leaf, weight) pairs that
-:func:`h2g_points.train.lift.lift_to_splats` records for every view), each group of the 3D tree has
-a mask in every view it appears in, and so an IoU with every node of that view's forest.
+view, leaves: the finest). Two leaves of one view are *together at level k of L* when their lowest
+common ancestor lies at relative depth at least ``t_k = k / (L - 1)`` of their root-to-leaf paths
+(mean of the two paths): level 0 asks for the same tree, level L-1 for the same leaf, a middle level
+for an ancestor at least that far down.
 
-Level ``k`` of ``L`` stands for the nodes at relative depth ``t_k = k / (L - 1)`` of the forests:
-on every root-to-leaf path of ``P`` edges, the node ``round(t_k P)`` edges below the root (level 0:
-the roots, level L-1: the leaves). A group's score for level k is its IoU with the best-matching
-level-k node of each view, averaged over the views with the group's visible weight. The cut of the
-tree for level k (an antichain of groups, nested inside the cut of level k-1) maximises the summed
-``size x score`` of its groups, by dynamic programming over the tree; a splat's label at level k is
-the group of the cut on its branch (or its deepest group where its branch ends above the cut).
+Seen through the splats (the (splat, leaf, weight) pairs that
+:func:`h2g_points.train.lift.lift_to_splats` records for every view), every group of the 3D tree
+covers pixels of the views' leaves. For a group with children, its *togetherness* at level k is the
+weighted fraction of pixel pairs across two different children that the views hold together at
+level k (:func:`together_scores`). The cut for level k is found top-down from the cut of level k-1
+(level 0 from the root): a group stays whole when its togetherness is at least ``threshold``
+(``export.level_together``), when it has no children, or when no view shows two of its children;
+otherwise its children are examined (:func:`together_cuts`). Cuts are nested by construction, and a
+splat's label at level k is the group of the cut on its branch.
 
-The rule reads the method's own input, never the ground truth: the named levels follow the levels
-the 2D trees hold (with SAM-like nested proposals: whole objects or groups at the roots, parts at
-the leaves), whatever distances the features put between them.
+The rule reads the method's own input, never the ground truth: the named levels follow what the 2D
+trees group together, whatever distances the features put between the groups. ``docs/METHOD.md``
+has it measured against the rule 'eps' (cuts by the height of the splits).
 """
 
 from __future__ import annotations
@@ -25,41 +28,44 @@ import numpy as np
 from h2g_points.export.hierarchy import GroupTree
 
 
-def _leaf_membership(parents: np.ndarray, n_leaves: int) -> np.ndarray:
-    """float [nodes, leaves]: 1 where the leaf lies under the node (a leaf under itself)."""
-    n = parents.shape[0]
-    m = np.zeros((n, n_leaves))
+def _together(parents: np.ndarray, n_leaves: int, ts: list[float]) -> np.ndarray:
+    """bool [levels, L, L]: leaves a and b are together at level k when their lowest common ancestor
+    lies at relative depth >= t_k of their root-to-leaf paths (mean of the two), i.e. level 0: the
+    same tree, level L-1 (t = 1): the same leaf."""
+    paths = []
     for leaf in range(n_leaves):
-        node = leaf
-        while node >= 0:
-            m[node, leaf] = 1.0
-            node = parents[node]
-    return m
+        p = [leaf]
+        while parents[p[-1]] >= 0:
+            p.append(int(parents[p[-1]]))
+        paths.append(p[::-1])  # root .. leaf
+    out = np.zeros((len(ts), n_leaves, n_leaves), bool)
+    for a in range(n_leaves):
+        pa = paths[a]
+        for b in range(a, n_leaves):
+            pb = paths[b]
+            if pa[0] != pb[0]:
+                continue
+            d = 0
+            while d + 1 < min(len(pa), len(pb)) and pa[d + 1] == pb[d + 1]:
+                d += 1
+            rel = 1.0 if a == b else 0.5 * (d / max(len(pa) - 1, 1) + d / max(len(pb) - 1, 1))
+            for k, t in enumerate(ts):
+                if rel >= t - 1e-9:
+                    out[k, a, b] = out[k, b, a] = True
+    return out
 
 
-def _level_nodes(parents: np.ndarray, n_leaves: int, t: float) -> np.ndarray:
-    """Forest nodes at relative depth ``t`` of the root-to-leaf paths (one per leaf, deduplicated)."""
-    out = set()
-    for leaf in range(n_leaves):
-        path = [leaf]
-        while parents[path[-1]] >= 0:
-            path.append(int(parents[path[-1]]))
-        path.reverse()  # root .. leaf
-        out.add(path[int(round(t * (len(path) - 1)))])
-    return np.asarray(sorted(out), np.int64)
-
-
-def level_scores(tree: GroupTree, pairs: dict, forests: dict, levels: int) -> np.ndarray:
-    """float [M, levels]: every group's agreement (IoU, view-weighted) with each level of the forests.
-
-    ``pairs``: arrays ``view`` (index into ``forests``' keys order as given by ``views``), ``splat``,
-    ``leaf``, ``weight``; ``forests``: view index -> (parents, n_leaves)."""
+def together_scores(tree: GroupTree, pairs: dict, forests: dict, levels: int) -> np.ndarray:
+    """float [M, levels]: for every group with children, the weighted fraction of pixel pairs across
+    two of its children that the views' forests hold together at each level (NaN without children or
+    without any such pair)."""
     m = tree.num_nodes
-    order = np.argsort(tree.depth)[::-1]  # children before parents
     par = tree.parent
+    order = np.argsort(tree.depth)[::-1]
+    kids = tree.children
+    ts = [0.0] if levels == 1 else [k / (levels - 1) for k in range(levels)]
     num = np.zeros((m, levels))
     den = np.zeros(m)
-    ts = [0.0] if levels == 1 else [k / (levels - 1) for k in range(levels)]
     for v, (parents, n_leaves) in forests.items():
         sel = pairs["view"] == v
         node = tree.leaf[pairs["splat"][sel]]
@@ -70,50 +76,48 @@ def level_scores(tree: GroupTree, pairs: dict, forests: dict, levels: int) -> np
             continue
         c = np.zeros((m, n_leaves))
         np.add.at(c, (node[ok], leaf[ok]), w[ok])
-        for n in order:  # up the tree: a group holds its descendants
+        own = c.copy()
+        for n in order:
             if par[n] >= 0:
                 c[par[n]] += c[n]
-        member = _leaf_membership(np.asarray(parents), n_leaves)
-        inter = c @ member.T  # [M, nodes of the forest]
-        area3 = c.sum(1)
-        area2 = member @ c[0] if c.shape[0] else np.zeros(member.shape[0])
-        union = area3[:, None] + area2[None, :] - inter
-        iou = np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
-        for k, t in enumerate(ts):
-            nodes = _level_nodes(np.asarray(parents), n_leaves, t)
-            num[:, k] += area3 * iou[:, nodes].max(axis=1)
-        den += area3
-    return num / np.maximum(den, 1e-12)[:, None]
+        tog = _together(np.asarray(parents), n_leaves, ts).astype(np.float64)  # [K, L, L]
+        for n in range(m):
+            if not kids[n]:
+                continue
+            xs = c[kids[n]]  # [children, L]
+            tot = c[n] - own[n]  # the children's sum
+            s = xs.sum(1)
+            cross = s.sum() ** 2 - (s**2).sum()
+            if cross <= 0:
+                continue
+            for k in range(levels):
+                t = tog[k]
+                num[n, k] += tot @ t @ tot - np.einsum("cl,lm,cm->", xs, t, xs)
+            den[n] += cross
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den[:, None] > 0, num / den[:, None], np.nan)
 
 
-def supervision_cuts(tree: GroupTree, scores: np.ndarray) -> list[np.ndarray]:
-    """For every level, the bool [M] cut (nested, coarse to fine) maximising sum size x score."""
+def together_cuts(tree: GroupTree, scores: np.ndarray, threshold: float = 0.5) -> list[np.ndarray]:
+    """Nested cuts, coarse to fine: top-down from the previous level's cut, a group is kept whole at
+    level k when its children are together at level k with weight >= ``threshold`` (or it has no
+    children, or no view shows two of them), else its children are examined."""
     m, levels = scores.shape
-    size = tree.size.astype(np.float64)
     kids = tree.children
-    absorbed = size - np.array([sum(size[c] for c in kids[n]) for n in range(m)])
-    order = np.argsort(tree.depth)[::-1]
     cuts = []
-    allowed = np.zeros(m, bool)
-    allowed[0] = True  # level 0 starts from the root
+    start = [0]
     for k in range(levels):
-        own = size * scores[:, k]
-        best = np.zeros(m)
-        take = np.zeros(m, bool)
-        for n in order:
-            below = absorbed[n] * scores[n, k] + sum(best[c] for c in kids[n]) if kids[n] else -np.inf
-            take[n] = own[n] >= below
-            best[n] = max(own[n], below)
         cut = np.zeros(m, bool)
-        stack = list(np.flatnonzero(allowed))
+        stack = list(start)
         while stack:
             n = stack.pop()
-            if take[n] or not kids[n]:
+            s = scores[n, k]
+            if not kids[n] or not np.isfinite(s) or s >= threshold:
                 cut[n] = True
             else:
                 stack += kids[n]
         cuts.append(cut)
-        allowed = cut
+        start = list(np.flatnonzero(cut))
     return cuts
 
 

@@ -29,7 +29,7 @@ import numpy as np
 
 from h2g_points.errors import InputError
 from h2g_points.export.hierarchy import GroupTree, build_hierarchy, first_levels
-from h2g_points.export.levels import labels_from_cuts, level_scores, supervision_cuts
+from h2g_points.export.levels import labels_from_cuts, together_cuts, together_scores
 from h2g_points.export.linkage import linkage_tree
 from h2g_points.export.ply import write_points_ply
 from h2g_points.export.propagate import propagate_groups
@@ -49,9 +49,10 @@ LEVEL_RULES = {
     ),
 }
 LEVEL_RULES["supervision"] = (
-    "supervision: level k of L is the cut of the tree (nested in level k-1's) whose groups best match, "
-    "seen through the splats in every training view, the nodes at relative depth k/(L-1) of the views' "
-    "2D supervision forests (level 0: their roots, level L-1: their leaves); h2g_points.export.levels"
+    "supervision: top-down from level k-1's cut, a group stays whole at level k of L when the training "
+    "views' 2D forests hold its children's pixels together (lowest common ancestor at relative depth "
+    ">= k/(L-1): level 0 the same tree, level L-1 the same leaf) for at least export.level_together "
+    "of the pixel pairs across two children; h2g_points.export.levels"
 )
 LABEL_MAP_RULE = "render label maps (uint16 PNG): value = node id + 1, 0 = none"
 
@@ -248,8 +249,8 @@ def export_work(work: str | os.PathLike, out: str | os.PathLike, cfg=None) -> Ex
     if rule == "supervision":
         forests = _forests(w, feats.pair_views) if feats.pairs is not None else None
         if forests:
-            scores = level_scores(tree, feats.pairs, forests, ecfg.levels)
-            cuts = supervision_cuts(tree, scores)
+            scores = together_scores(tree, feats.pairs, forests, ecfg.levels)
+            cuts = together_cuts(tree, scores, ecfg.level_together)
         else:
             note(
                 f"export: {w.features_file} holds no supervision pairs (or WORK/supervision is gone): "

@@ -53,6 +53,7 @@ export:
   levels: 3
   level_names: [coarse, medium, fine]
   level_rule: supervision
+  level_together: 0.5
   level_eps: []
   eps_coarse: [4.0, 3.0, 2.0, 1.5, 1.0, 0.75]
   eps_schedule: [0.5, 0.45, 0.4, 0.35, 0.3, 0.25, 0.2, 0.175, 0.15, 0.125, 0.1, 0.09, 0.08, 0.07, 0.06,
