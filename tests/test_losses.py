@@ -532,3 +532,53 @@ def test_euclidean_loss(forest):
     assert float(good.detach()) < 0.5 * float(bad.detach())
     lone, parts = euclidean_loss(u[:5], torch.zeros(5, dtype=torch.int64), forest, cfg, 0.1)
     assert float(parts["leaf"]) == 0 and float(parts["root"]) == 0 and math.isfinite(float(lone.detach()))
+
+
+# ----------------------------------------------------------------------------------------------
+# the level-ball term (not in the paper; loss.levels_weight)
+
+
+def _level_forest():
+    # two trees: root 6 -> {4, 5}; 4 -> {0, 1}; 5 -> {2}; leaf 3 a tree of its own
+    from h2g_points.train.losses import Forest
+
+    return Forest.from_parents(torch.tensor([4, 4, 5, -1, 6, 6, -1]), 4)
+
+
+def test_level_nodes_follow_relative_depth():
+    from h2g_points.train.loss_levels import level_nodes
+
+    f = _level_forest()
+    nodes = level_nodes(f, torch.arange(4), 3)
+    assert nodes[0].tolist() == [6, 6, 6, 3]  # the roots
+    assert nodes[1].tolist() == [4, 4, 5, 3]  # halfway down a path of 2 edges
+    assert nodes[2].tolist() == [0, 1, 2, 3]  # the leaves
+
+
+def test_level_ball_loss_is_zero_for_separated_balls_and_positive_otherwise():
+    from h2g_points.geometry.lorentz import exp0
+    from h2g_points.train.loss_levels import level_ball_loss
+
+    f = _level_forest()
+    # tangent points: trees far apart, the two children of root 6 apart, leaves 0 and 1 apart
+    centre = {0: [0.0, 0, 0], 1: [0.6, 0, 0], 2: [0.0, 2.0, 0], 3: [6.0, 0, 0]}
+    labels = torch.tensor([0, 0, 1, 1, 2, 2, 3, 3])
+    z = torch.tensor([centre[int(i)] for i in labels], dtype=torch.float64)
+    s = exp0(z, 1.0)
+    radii, seps = [1.5, 0.35, 0.1], [4.5, 1.5, 0.5]
+    assert float(level_ball_loss(s, labels, f, 1.0, radii, seps)) == pytest.approx(0.0, abs=1e-10)
+    z2 = z.clone()
+    z2[labels == 3] = torch.tensor([1.0, 0, 0], dtype=torch.float64)  # tree 3 too close to tree 6
+    assert float(level_ball_loss(exp0(z2, 1.0), labels, f, 1.0, radii, seps)) > 0.1
+
+
+def test_level_ball_loss_gradcheck():
+    from h2g_points.geometry.lorentz import exp0
+    from h2g_points.train.loss_levels import level_ball_loss
+
+    f = _level_forest()
+    g = torch.Generator().manual_seed(0)
+    labels = torch.tensor([0, 0, 1, 1, 2, 2, 3, 3])
+    z = (torch.randn(8, 4, generator=g, dtype=torch.float64) * 0.8).requires_grad_(True)
+    fn = lambda v: level_ball_loss(exp0(v, 1.0), labels, f, 1.0, [1.0, 0.35, 0.1], [4.5, 1.5, 0.5])  # noqa: E731
+    assert torch.autograd.gradcheck(fn, (z,), eps=1e-6, atol=1e-6)

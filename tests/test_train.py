@@ -101,6 +101,50 @@ def test_features_separate_ground_truth_objects(trained):
     assert ratio > 1.1, f"between/within object distance ratio {ratio:.3f}"
 
 
+def test_lifted_features_are_the_weighted_mean_of_the_supervised_rays(trained):
+    """features.npz's lifted features and supervised weights against a numpy reference over every
+    supervised pixel of every training view; the (splat, leaf) pairs sum to the same weights."""
+    from h2g_points.scene import load_scene
+    from h2g_points.splats import Splats
+    from h2g_points.supervision import load_supervision
+    from h2g_points.train.field import GroupingField
+    from h2g_points.train.views import render_topk
+
+    scene_dir, work, cfg, _ = trained
+    w_dir = WorkDir(work)
+    scene = load_scene(scene_dir, cfg.scene)
+    splats = Splats.load(w_dir.splats_file)
+    field = GroupingField.load(work)
+    feats = np.load(w_dir.features_file)
+    u = field.u.detach().numpy().astype(np.float64)
+    n, k = u.shape[0], cfg.grouping.top_k
+    weight = np.zeros(n)
+    acc = np.zeros_like(u)
+    for view in scene.train_views:
+        leaf = load_supervision(w_dir.supervision_file(view.stem)).leaf_labels
+        ids, w, alpha = (t.numpy() for t in render_topk(splats, view, top_k=k))
+        ok = (leaf >= 0) & (alpha >= cfg.grouping.min_alpha) & (ids[..., 0] >= 0)
+        ids, w = ids[ok], np.where(ids[ok] >= 0, w[ok], 0.0).astype(np.float64)
+        w /= w.sum(axis=1, keepdims=True)
+        h = (u[np.maximum(ids, 0)] * w[..., None]).sum(axis=1)  # the rays' pre-head features
+        for j in range(k):
+            sel = ids[:, j] >= 0
+            np.add.at(weight, ids[sel, j], w[sel, j])
+            np.add.at(acc, ids[sel, j], w[sel, j, None] * h[sel])
+    np.testing.assert_allclose(feats["supervised_weight"], weight, rtol=1e-4, atol=1e-5)
+    seen = weight > 0
+    assert 0.5 < seen.mean() < 1.0  # some splats are never a contributor of a supervised ray
+    h_lift = u.copy()
+    h_lift[seen] = acc[seen] / weight[seen, None]
+    with torch.no_grad():
+        ref = field.to_tangent(field.embed(torch.from_numpy(h_lift).float())).numpy()
+    np.testing.assert_allclose(feats["lifted"], ref, atol=2e-4)
+    np.testing.assert_allclose(feats["lifted"][~seen], feats["tangent"][~seen], atol=1e-6)
+    pair_total = np.bincount(feats["pair_splat"], weights=feats["pair_weight"], minlength=n)
+    np.testing.assert_allclose(pair_total, weight, rtol=1e-4, atol=1e-5)
+    assert len(feats["pair_views"]) == len(scene.train_views)
+
+
 def test_resume_equals_uninterrupted(tiny_scene, tmp_path):
     from h2g_points.splats import Splats
     from h2g_points.train.grouping import train_grouping

@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 from h2g_points.config.fields import check_choices
@@ -151,6 +151,15 @@ class LossConfig:
     euclidean_margin: float = 0.25
     """Compactness margin of the Euclidean variant: chord distance on the unit sphere (orthogonal
     leaves are 1.41 apart; 0.25 plays the part compact_margin plays in hyperbolic space)."""
+    levels_weight: float = 0.0
+    """Weight (inside hierarchy_weight) of the level-ball term, not in the paper
+    (:mod:`h2g_points.train.loss_levels`): every level of the 2D forest a ball in the tangent space;
+    0 is the paper's objective."""
+    level_radii: list[float] = field(default_factory=lambda: [1.0, 0.35, 0.1])
+    """Level-ball term: the radius of a level's groups around their centre, coarse to fine (tangent
+    space units: the Completeness affinity exp(-d^2) is 0.99 at d = 0.1 and 0.001 at d = 2.6)."""
+    level_separations: list[float] = field(default_factory=lambda: [4.5, 1.5, 0.5])
+    """Level-ball term: the least distance between the centres of sibling groups at each level."""
     use_leaf: bool = True
     use_root: bool = True
     use_compact: bool = True
@@ -171,8 +180,19 @@ class LossConfig:
             "compact_margin",
             "max_norm",
             "euclidean_margin",
+            "levels_weight",
         ):
             if getattr(self, name) < 0:
                 raise InputError(f"config key 'loss.{name}': expected >= 0, got {getattr(self, name)}")
+        if len(self.level_radii) != len(self.level_separations) or not self.level_radii:
+            raise InputError(
+                "config keys 'loss.level_radii' and 'loss.level_separations': expected one value per level "
+                f"each (same count, >= 1), got {self.level_radii} and {self.level_separations}"
+            )
+        if any(v <= 0 for v in [*self.level_radii, *self.level_separations]):
+            raise InputError(
+                f"config keys 'loss.level_radii' and 'loss.level_separations': expected values > 0, "
+                f"got {self.level_radii} and {self.level_separations}"
+            )
         if self.lca_triplets < 0:
             raise InputError(f"config key 'loss.lca_triplets': expected >= 0, got {self.lca_triplets}")

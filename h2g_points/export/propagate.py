@@ -29,6 +29,43 @@ def auto_radius(xyz: np.ndarray, factor: float = 5.0) -> float:
     return factor * float(np.median(d[:, 1]))
 
 
+def neighbour_weights(
+    xyz: np.ndarray, src: np.ndarray, dst: np.ndarray, *, k: int = 8, radius: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """(index into ``src`` [m, k], weight [m, k]) of the ``k`` nearest ``src`` rows of every ``dst``
+    row of ``xyz``: ``1 / distance`` within ``radius`` (0: :func:`auto_radius` of ``xyz[src]``), else 0."""
+    from scipy.spatial import cKDTree
+
+    r = radius if radius > 0 else auto_radius(xyz[src])
+    kk = min(k, src.size)
+    d, j = cKDTree(xyz[src]).query(xyz[dst], k=kk)
+    if kk == 1:
+        d, j = d[:, None], j[:, None]
+    return j, np.where(d <= r, 1.0 / np.maximum(d, 1e-9), 0.0)
+
+
+def propagate_features(
+    xyz: np.ndarray, features: np.ndarray, fill: np.ndarray, *, k: int = 8, radius: float = 0.0
+) -> np.ndarray:
+    """``features`` [N, D] with the rows of ``fill`` replaced by the weighted mean of their clustered
+    neighbours' (the rows not in ``fill``); rows with no neighbour within the radius become NaN."""
+    xyz = np.asarray(xyz, np.float64)
+    fill = np.asarray(fill, bool)
+    out = np.array(features, np.float64, copy=True)
+    src = np.flatnonzero(~fill & np.isfinite(xyz).all(axis=1) & np.isfinite(out).all(axis=1))
+    dst = np.flatnonzero(fill)
+    if dst.size == 0:
+        return out
+    if src.size == 0:
+        out[dst] = np.nan
+        return out
+    j, w = neighbour_weights(xyz, src, dst, k=k, radius=radius)
+    tot = w.sum(axis=1, keepdims=True)
+    with np.errstate(invalid="ignore"):
+        out[dst] = (out[src][j] * w[..., None]).sum(axis=1) / tot
+    return out
+
+
 def propagate_groups(
     xyz: np.ndarray, leaf: np.ndarray, fill: np.ndarray, *, k: int = 8, radius: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -36,21 +73,14 @@ def propagate_groups(
     of ``fill`` (bool [N]) given their neighbours' group (see the module docstring).
 
     ``radius`` 0: :func:`auto_radius` of the clustered splats."""
-    from scipy.spatial import cKDTree
-
     leaf = np.asarray(leaf, np.int32).copy()
     src = np.flatnonzero((leaf >= 0) & np.isfinite(xyz).all(axis=1))
     dst = np.flatnonzero(np.asarray(fill, bool) & np.isfinite(xyz).all(axis=1) & (leaf < 0))
     propagated = np.zeros(leaf.shape[0], bool)
     if src.size == 0 or dst.size == 0:
         return leaf, propagated
-    r = radius if radius > 0 else auto_radius(xyz[src])
-    kk = min(k, src.size)
-    d, j = cKDTree(xyz[src]).query(xyz[dst], k=kk)
-    if kk == 1:
-        d, j = d[:, None], j[:, None]
+    j, w = neighbour_weights(xyz, src, dst, k=k, radius=radius)
     groups = leaf[src][j]  # [m, k]
-    w = np.where(d <= r, 1.0 / np.maximum(d, 1e-9), 0.0)
     has = w.sum(axis=1) > 0
     # weighted vote per row: sort each row's groups, sum the weights of equal runs
     order = np.argsort(groups, axis=1)

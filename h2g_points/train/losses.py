@@ -136,7 +136,13 @@ def hierarchy_loss(
         n_trip = int(trip.shape[0])
         if n_trip:
             lca = lca_order_loss(protos.prototypes, trip, c, cfg.tau_lca)
+    levels = zero
+    if cfg.levels_weight > 0:
+        from h2g_points.train.loss_levels import level_ball_loss
+
+        levels = level_ball_loss(s, leaf_labels, forest, float(c), cfg.level_radii, cfg.level_separations)
     hier = cfg.leaf_weight * leaf + cfg.root_weight * root + cfg.compact_weight * comp + cfg.lca_weight * lca
+    hier = hier + cfg.levels_weight * levels
     total = cfg.hierarchy_weight * hier + cfg.norm_weight * norm
     if s.requires_grad and not total.requires_grad:  # every term 0: keep backward() working
         total = total + _zero(s)
@@ -148,6 +154,7 @@ def hierarchy_loss(
         compact=comp,
         lca=lca,
         norm=norm,
+        levels=levels,
         total=total,
         n_leaves=protos.leaves.numel(),
         n_roots=n_roots,

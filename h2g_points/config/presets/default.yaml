@@ -45,10 +45,28 @@ grouping: {feature_dim: 256, curvature: 1.0, iterations: 20000, rays_per_iter: 8
   splat_lr_scale: 10.0, warmup: 1000, weight_decay: 1.0e-06, grad_clip: 1.0, top_k: 8, min_alpha: 0.5,
   contributors: mean, head: linear, splat_dim: 32, pool_per_view: 65536, init_std: 0.01, variant: hyperbolic,
   euclidean_temperature: 0.1, checkpoint_every: 2000}
-loss: {hierarchy_weight: 0.5, leaf_weight: 1.0, root_weight: 2.0, compact_weight: 1.0, lca_weight: 0.05,
-  norm_weight: 0.1, tau_leaf: 0.22, tau_root: 0.2, tau_lca: 0.5, compact_margin: 0.25, max_norm: 4.0,
-  root_centroid: prototypes, lca_triplets: 1024, euclidean_margin: 0.25, use_leaf: true, use_root: true,
-  use_compact: true, use_lca: true}
+loss:
+  hierarchy_weight: 0.5
+  leaf_weight: 1.0
+  root_weight: 2.0
+  compact_weight: 1.0
+  lca_weight: 0.05
+  norm_weight: 0.1
+  tau_leaf: 0.22
+  tau_root: 0.2
+  tau_lca: 0.5
+  compact_margin: 0.25
+  max_norm: 4.0
+  root_centroid: prototypes
+  lca_triplets: 1024
+  euclidean_margin: 0.25
+  levels_weight: 0.0
+  level_radii: [1.0, 0.35, 0.1]
+  level_separations: [4.5, 1.5, 0.5]
+  use_leaf: true
+  use_root: true
+  use_compact: true
+  use_lca: true
 export:
   levels: 3
   level_names: [coarse, medium, fine]
