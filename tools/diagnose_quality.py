@@ -1,32 +1,15 @@
-"""Where the hierarchy is lost: the ceiling at every step from the 2D trees to the exported levels.
+"""Where the hierarchy is lost: the ceiling at every step from the 2D trees to the named levels.
 
-    python tools/diagnose_quality.py --scene SCENE --work WORK --out OUT          # one finished run
-    python tools/diagnose_quality.py --presets tabletop cluttered --seeds 0 1 2 \
-        --proposals builtin oracle --root /tmp/h2g_diagnose                        # make and measure runs
+    python -m tools.diagnose_quality --scene SCENE --work WORK --out OUT        # one finished run
+    python -m tools.diagnose_quality --presets tabletop cluttered --seeds 0 1 2 \
+        --proposals builtin oracle --root /tmp/h2g_diagnose --eval --write      # make and measure runs
 
-For a synthetic scene (``SCENE/gt/``) and a finished run (``WORK``: supervision, splats, grouping
-features; ``OUT``: the export), per ground-truth level (group, object, part), the best IoU that each
-step of the chain still allows, every ground-truth region counted once per view (2D steps) or once
-(3D steps):
-
-1. ``2d_tree``: per training view and GT region, the best IoU of any node of that view's supervision
-   forest (a node's mask is the union of its leaves);
-2. ``ray_ball``: per held-out view and GT region, the best IoU of a ball around the region's mean
-   rendered tangent feature, over every radius (the Completeness query with an oracle centre);
-3. ``splat_ball``: the same in 3D over the splats matched to GT points (each splat takes the labels of
-   its nearest GT point within 3x the GT points' median spacing) and the per-splat features the export
-   clusters (``lifted`` in features.npz when present, with the splats below ``export.min_weight``
-   given their clustered neighbours' features as the export gives them their groups;
-   ``table_ball``: the trained per-splat vectors);
-4. ``tree_node``: the best node of the exported tree (``hierarchy.json``, every node);
-5. ``level_any`` / ``level_same``: the best exported group of any named level / of the same level.
-
-``keep`` is the ratio of a step's mean to the step before it. Coverage: per splat, the total top-K
-compositing weight it receives over the supervised rays of all training views (the rays the grouping
-stage trains on), how many splats get none or little of it, and how far they lie from the GT surface.
-
-Prints one JSON document; ``--write`` puts the tables (mean over the runs) into the "diagnose"
-section of BENCHMARKS.md.
+The steps (2D tree, ray ball, splat ball, tree node, named levels) and the splat coverage are
+:mod:`h2g_points.eval.chain`'s; this tool makes the runs (synthetic scene, colour stage shared by the
+proposal sources, supervision, grouping, export; with ``--eval`` also ``h2g-points eval``), prints
+one JSON document and the tables, and with ``--write`` puts the tables (means over the seeds, with
+the group counts of the named levels and the 3D Completeness) into the "diagnose" section of
+BENCHMARKS.md. Runs under ``--root`` are reused.
 """
 
 from __future__ import annotations
@@ -38,6 +21,8 @@ import shutil
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 from h2g_points.eval.chain import (  # noqa: F401  (the names experiment scripts use)
     EXTRA,
@@ -63,9 +48,18 @@ def log(*a):
 
 
 def make_run(
-    root: Path, preset: str, seed: int, proposals: str, config: str, sets: list[str], views: int, size
+    root: Path,
+    preset: str,
+    seed: int,
+    proposals: str,
+    config: str,
+    sets: list[str],
+    views: int,
+    size,
+    completeness: bool = False,
 ):
-    """Synthetic scene, colour stage (shared by the proposal sources), supervision, grouping, export."""
+    """Synthetic scene, colour stage (shared by the proposal sources), supervision, grouping, export;
+    with ``completeness`` also the evaluation (``h2g-points eval``: 3D Completeness, group recall)."""
     from h2g_points.config import load_config
     from h2g_points.export.pipeline import export_work
     from h2g_points.layout import OutDir, WorkDir
@@ -95,7 +89,68 @@ def make_run(
         supervise_scene(scene, work.root, cfg)
         train(scene, work.root, cfg, stage="grouping")
         export_work(work.root, out.root, cfg)
+    if completeness and not out.metrics_json.exists():
+        from h2g_points.eval.pipeline import evaluate
+
+        log(f"[{preset} s{seed} {proposals}] evaluate")
+        evaluate(out.root, scene / "gt", cfg)
     return scene, work.root, out.root, cfg
+
+
+def completeness_of(out_dir: Path) -> dict | None:
+    """The paper's 3D Completeness (view-wise) of an evaluated output, per level and mean."""
+    path = Path(out_dir) / "metrics.json"
+    if not path.exists():
+        return None
+    comp = (json.loads(path.read_text()).get("completeness")) or {}
+    if "view_wise_mean" not in comp:
+        return None
+    out = {k: v["view_wise"] for k, v in comp.get("levels", {}).items()}
+    out["mean"] = comp["view_wise_mean"]
+    return out
+
+
+def markdown(results: dict, args, seconds: float) -> str:
+    from tools.benchmarks_md import machine_line
+
+    cmd = "python -m tools.diagnose_quality " + " ".join(sys.argv[1:])
+    lines = [
+        "## Quality chain: what each step keeps of the 2D supervision",
+        "",
+        f"`{cmd}` on {machine_line()}, {time.strftime('%Y-%m-%d')} ({seconds / 60:.0f} min, cached runs reused).",
+        "",
+        "Per ground-truth level, the best IoU each step still allows (h2g_points.eval.chain): `2d_tree` the "
+        "best node of each training view's supervision forest; `ray_ball` a ball around a region's mean "
+        "rendered feature in the held-out views; `splat_ball` the same over the splats matched to GT "
+        "points with the features the export clusters; `tree_node` the best node of hierarchy.json; "
+        "`level_any` / `level_same` the best group of any named level / of the same level; "
+        "`table_ball` (not a step) the trained per-splat vectors themselves. `keep`: the ratio of a step's "
+        "mean to the step before. Means over the seeds.",
+        "",
+    ]
+    for (preset, prop), rs in results.items():
+        seeds = [int(Path(r["scene"]).parent.name.split("_s")[-1]) for r in rs]
+        counts = np.mean([r["exported_groups"] for r in rs], axis=0)
+        gt = np.mean([list(r["gt_groups"].values()) for r in rs], axis=0)
+        comps = [c for c in (completeness_of(r["out"]) for r in rs) if c]
+        lines += [f"### {preset}, {prop} proposals (seeds {seeds})", "", chain_table(rs), ""]
+        lines.append(
+            "Groups per named level (mean over seeds): "
+            + ", ".join(f"{e:.1f}" for e in counts)
+            + " against the ground truth's "
+            + ", ".join(f"{g:.1f}" for g in gt)
+            + ". Splats that no supervised ray saw (propagated labels): "
+            + f"{np.mean([r['coverage']['no_weight'] / r['coverage']['splats'] for r in rs]):.0%}."
+        )
+        if comps:
+            keys = [k for k in comps[0] if k != "mean"]
+            lines.append(
+                "3D Completeness, view-wise: "
+                + ", ".join(f"{k} {np.mean([c[k] for c in comps]):.3f}" for k in keys)
+                + f", mean {np.mean([c['mean'] for c in comps]):.3f}."
+            )
+        lines.append("")
+    return "\n".join(lines)
 
 
 def main() -> int:
@@ -112,6 +167,7 @@ def main() -> int:
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--root", type=Path, default=Path("/tmp/h2g_diagnose"))
     ap.add_argument("--write", action="store_true", help="write the tables into BENCHMARKS.md")
+    ap.add_argument("--eval", action="store_true", help="also evaluate every run (3D Completeness)")
     args = ap.parse_args()
     os.environ.setdefault("H2G_PROGRESS", "0")
     t0 = time.perf_counter()
@@ -125,7 +181,7 @@ def main() -> int:
         for prop in args.proposals:
             for seed in args.seeds:
                 scene, work, out, cfg = make_run(
-                    args.root, preset, seed, prop, args.config, args.set, args.views, args.size
+                    args.root, preset, seed, prop, args.config, args.set, args.views, args.size, args.eval
                 )
                 log(f"[{preset} s{seed} {prop}] diagnose")
                 results.setdefault((preset, prop), []).append(diagnose(scene, work, out, cfg))
@@ -134,6 +190,12 @@ def main() -> int:
     print(json.dumps(doc, indent=1))
     for (preset, prop), rs in results.items():
         log(f"\n{preset}, {prop} ({len(rs)} runs)\n" + table(rs))
+    if args.write and args.presets:
+        from tools.benchmarks_md import update_section
+
+        update_section(
+            "diagnose", markdown({k: v for k, v in results.items() if k[0] != "run"}, args, doc["seconds"])
+        )
     return 0
 
 
