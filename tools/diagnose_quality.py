@@ -97,6 +97,35 @@ def make_run(
     return scene, work.root, out.root, cfg
 
 
+EXPORT_VARIANTS = {
+    "table features": ["export.features=table"],
+    "HDBSCAN tree": ["export.tree=hdbscan"],
+    "levels by eps": ["export.level_rule=eps"],
+    "no propagation": ["export.min_weight=0"],
+    "before (table, HDBSCAN, eps)": [
+        "export.features=table",
+        "export.tree=hdbscan",
+        "export.level_rule=eps",
+        "export.min_weight=0",
+    ],
+}
+
+
+def export_variant(scene: Path, work: Path, out: Path, cfg, name: str, sets: list[str]) -> dict:
+    """Re-export a finished run with other export settings into a sibling folder; its chain."""
+    import dataclasses
+
+    from h2g_points.config import load_config
+    from h2g_points.export.pipeline import export_work
+
+    slug = "".join(ch if ch.isalnum() else "_" for ch in name)
+    vout = out.parent / f"out_{slug}"
+    vcfg = dataclasses.replace(cfg, export=load_config(None, sets).export)
+    if not (vout / "export" / "hierarchy.json").exists():
+        export_work(work, vout, vcfg)
+    return quality_chain(scene, work, vout, vcfg)
+
+
 def completeness_of(out_dir: Path) -> dict | None:
     """The paper's 3D Completeness (view-wise) of an evaluated output, per level and mean."""
     path = Path(out_dir) / "metrics.json"
@@ -110,7 +139,27 @@ def completeness_of(out_dir: Path) -> dict | None:
     return out
 
 
-def markdown(results: dict, args, seconds: float) -> str:
+def variants_table(default: list[dict], variants: dict[str, list[dict]]) -> str:
+    """Markdown: the export's alternatives on the same trained runs (means over levels and seeds)."""
+
+    def m(rs, step):
+        return np.mean([np.mean([v for v in r["means"][step].values() if v is not None]) for r in rs])
+
+    lines = [
+        "| export | tree_node | level_any | level_same | groups per level |",
+        "|---|---|---|---|---|",
+    ]
+    for name, rs in [("this export (default)", default), *variants.items()]:
+        counts = np.mean([r["exported_groups"] for r in rs], axis=0)
+        lines.append(
+            f"| {name} | {m(rs, 'tree_node'):.3f} | {m(rs, 'level_any'):.3f} | {m(rs, 'level_same'):.3f} | "
+            + " / ".join(f"{c:.1f}" for c in counts)
+            + " |"
+        )
+    return "\n".join(lines)
+
+
+def markdown(results: dict, args, seconds: float, variants: dict | None = None) -> str:
     from tools.benchmarks_md import machine_line
 
     cmd = "python -m tools.diagnose_quality " + " ".join(sys.argv[1:])
@@ -150,6 +199,13 @@ def markdown(results: dict, args, seconds: float) -> str:
                 + f", mean {np.mean([c['mean'] for c in comps]):.3f}."
             )
         lines.append("")
+        if variants and (preset, prop) in variants:
+            lines += [
+                "The export's alternatives on the same trained features (docs/METHOD.md):",
+                "",
+                variants_table(rs, variants[(preset, prop)]),
+                "",
+            ]
     return "\n".join(lines)
 
 
@@ -168,10 +224,16 @@ def main() -> int:
     ap.add_argument("--root", type=Path, default=Path("/tmp/h2g_diagnose"))
     ap.add_argument("--write", action="store_true", help="write the tables into BENCHMARKS.md")
     ap.add_argument("--eval", action="store_true", help="also evaluate every run (3D Completeness)")
+    ap.add_argument(
+        "--export-variants",
+        action="store_true",
+        help="also re-export every run with the export's alternatives (features, tree, level rule, propagation)",
+    )
     args = ap.parse_args()
     os.environ.setdefault("H2G_PROGRESS", "0")
     t0 = time.perf_counter()
     results: dict[tuple[str, str], list[dict]] = {}
+    variants: dict[tuple[str, str], dict[str, list[dict]]] = {}
     if args.scene:
         if not (args.work and args.out):
             ap.error("--scene needs --work and --out")
@@ -185,7 +247,13 @@ def main() -> int:
                 )
                 log(f"[{preset} s{seed} {prop}] diagnose")
                 results.setdefault((preset, prop), []).append(diagnose(scene, work, out, cfg))
+                if args.export_variants:
+                    for name, sets in EXPORT_VARIANTS.items():
+                        log(f"[{preset} s{seed} {prop}] export variant: {name}")
+                        chain = export_variant(Path(scene), Path(work), Path(out), cfg, name, sets)
+                        variants.setdefault((preset, prop), {}).setdefault(name, []).append(chain)
     doc = {"|".join(k): v for k, v in results.items()}
+    doc["export_variants"] = {"|".join(k): v for k, v in variants.items()}
     doc["seconds"] = time.perf_counter() - t0
     print(json.dumps(doc, indent=1))
     for (preset, prop), rs in results.items():
