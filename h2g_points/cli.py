@@ -62,10 +62,24 @@ def main(argv: list[str] | None = None) -> int:
         if os.environ.get("H2G_DEBUG"):
             raise
         return 2
+    except OSError as exc:  # a write or read the stages did not name themselves: still one line
+        if os.environ.get("H2G_DEBUG"):
+            raise
+        print(f"h2g-points: error: {os_error_line(exc)}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("h2g-points: interrupted", file=sys.stderr)
         return 130
     return int(rc or 0)
+
+
+def os_error_line(exc: OSError) -> str:
+    """``PATH: reason`` of an OSError (a full disk says "no space left on the device")."""
+    import errno
+
+    reason = "no space left on the device" if exc.errno == errno.ENOSPC else (exc.strerror or str(exc))
+    where = exc.filename if exc.filename is not None else type(exc).__name__
+    return " ".join(f"{where}: {reason}".split())
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -9,9 +9,10 @@ WORK/
   colour/checkpoint.pt          stage-1 checkpoint; colour/splats.npz the fitted splats
   grouping/checkpoint.pt        stage-2 checkpoint; grouping/features.npz per-splat features
 OUT/
-  run.json                      {"scene": ..., "work": ...}
-  export/points_levels.ply, export/level_<k>.ply, export/hierarchy.json, export/features.npz
-  renders/<image_stem>/level_<k>.png, renders/<image_stem>/overlay_level_<k>.png
+  run.json                      {"scene": ..., "work": ..., "export": content id of export/}
+  export/points_levels.ply, export/level_<k>.ply, export/hierarchy.json, export/features.npz,
+  export/config.yaml, export/manifest.json (written as a unit: h2g_points.export.manifest)
+  renders/<image_stem>/level_<k>.png, renders/<image_stem>/overlay_level_<k>.png, renders/manifest.json
   metrics.json, metrics.md, report.md
 """
 
@@ -31,6 +32,9 @@ class WorkDir:
 
     def __init__(self, root: str | os.PathLike):
         object.__setattr__(self, "root", Path(root))
+
+    def __fspath__(self) -> str:  # a folder object stands for its path (Path(out), open(...), ...)
+        return str(self.root)
 
     @property
     def scene_json(self) -> Path:
@@ -79,31 +83,62 @@ class WorkDir:
     def features_file(self) -> Path:
         return self.grouping_dir / "features.npz"
 
+    def _scene_json(self) -> str | None:
+        """The scene named by scene.json (None when there is no scene.json)."""
+        if not self.scene_json.exists():
+            return None
+        data = read_state_json(
+            self.scene_json,
+            "delete it (or use another work folder) and run 'h2g-points supervise' or 'train' again",
+        )
+        scene = data.get("scene") if isinstance(data, dict) else None
+        if not isinstance(scene, str) or not scene:
+            raise InputError(
+                f'{self.scene_json}: damaged, expected {{"scene": PATH}}; delete it (or use another '
+                "work folder) and run 'h2g-points supervise' or 'train' again"
+            )
+        return scene
+
+    def check_scene(self, scene_dir: str | os.PathLike) -> None:
+        """An error if this work folder belongs to another scene (writes nothing)."""
+        scene_dir = str(Path(scene_dir).resolve())
+        old = self._scene_json()
+        if old and old != scene_dir:
+            raise InputError(
+                f"--work {self.root}: this work folder belongs to scene {old}, not {scene_dir}; use another folder"
+            )
+
     def bind_scene(self, scene_dir: str | os.PathLike) -> None:
         """Record which scene this work folder belongs to (checked by later stages)."""
         from h2g_points.utils.io import atomic_write_json
 
-        scene_dir = str(Path(scene_dir).resolve())
-        if self.scene_json.exists():
-            old = json.loads(self.scene_json.read_text()).get("scene")
-            if old and old != scene_dir:
-                raise InputError(
-                    f"--work {self.root}: this work folder belongs to scene {old}, not {scene_dir}; use another folder"
-                )
-        atomic_write_json(self.scene_json, {"scene": scene_dir})
+        self.check_scene(scene_dir)
+        atomic_write_json(self.scene_json, {"scene": str(Path(scene_dir).resolve())})
 
     def scene_dir(self) -> Path:
-        if not self.scene_json.exists():
+        scene = self._scene_json()
+        if scene is None:
             raise InputError(
                 f"{self.root}: not a work folder (no scene.json); run 'h2g-points supervise' or 'train' first"
             )
-        return Path(json.loads(self.scene_json.read_text())["scene"])
+        return Path(scene)
+
+    def read_meta(self) -> dict:
+        """meta.json ({} when there is none); a damaged one is an error naming it."""
+        if not self.meta_file.exists():
+            return {}
+        meta = read_state_json(
+            self.meta_file, "delete it (it only records versions, timings and finished stages) and rerun"
+        )
+        if not isinstance(meta, dict):
+            raise InputError(f"{self.meta_file}: damaged, expected a JSON object; delete it and rerun")
+        return meta
 
     def update_meta(self, **entries) -> None:
         """Merge ``entries`` into meta.json (versions, timings, ...)."""
         from h2g_points.utils.io import atomic_write_json
 
-        meta = json.loads(self.meta_file.read_text()) if self.meta_file.exists() else {}
+        meta = self.read_meta()
         for k, v in entries.items():
             if isinstance(v, dict) and isinstance(meta.get(k), dict):
                 meta[k].update(v)
@@ -112,12 +147,28 @@ class WorkDir:
         atomic_write_json(self.meta_file, meta)
 
 
+def read_state_json(path: Path, todo: str):
+    """A small JSON state file (scene.json, meta.json, run.json); a damaged one is an InputError
+    naming it and saying what to do (``todo``)."""
+    try:
+        text = path.read_text(encoding="utf-8")
+        return json.loads(text)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        what = "empty" if not path.stat().st_size else f"not JSON ({type(exc).__name__})"
+        raise InputError(f"{path}: damaged, {what}; {todo}") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror}); {todo}") from None
+
+
 @dataclass(frozen=True)
 class OutDir:
     root: Path
 
     def __init__(self, root: str | os.PathLike):
         object.__setattr__(self, "root", Path(root))
+
+    def __fspath__(self) -> str:  # a folder object stands for its path (Path(out), open(...), ...)
+        return str(self.root)
 
     @property
     def run_json(self) -> Path:
@@ -143,6 +194,10 @@ class OutDir:
         return self.export_dir / "features.npz"
 
     @property
+    def export_manifest(self) -> Path:
+        return self.export_dir / "manifest.json"
+
+    @property
     def renders_dir(self) -> Path:
         return self.root / "renders"
 
@@ -151,6 +206,10 @@ class OutDir:
 
     def render_overlay(self, image_stem: str, k: int) -> Path:
         return self.renders_dir / image_stem / f"overlay_level_{k}.png"
+
+    @property
+    def renders_manifest(self) -> Path:
+        return self.renders_dir / "manifest.json"
 
     @property
     def metrics_json(self) -> Path:
@@ -164,18 +223,30 @@ class OutDir:
     def report(self) -> Path:
         return self.root / "report.md"
 
-    def bind(self, scene_dir: str | os.PathLike, work_dir: str | os.PathLike) -> None:
+    def bind(
+        self, scene_dir: str | os.PathLike, work_dir: str | os.PathLike, export: str | None = None
+    ) -> None:
+        """Write run.json: the scene and work folder of this output (and the content id of the export
+        it names, which readers compare with ``export/manifest.json``)."""
         from h2g_points.utils.io import atomic_write_json
 
-        atomic_write_json(
-            self.run_json, {"scene": str(Path(scene_dir).resolve()), "work": str(Path(work_dir).resolve())}
-        )
+        doc = {"scene": str(Path(scene_dir).resolve()), "work": str(Path(work_dir).resolve())}
+        if export is not None:
+            doc["export"] = export
+        atomic_write_json(self.run_json, doc)
 
-    def read_binding(self) -> tuple[Path, Path]:
-        """(scene_dir, work_dir) of this output folder."""
+    def read_run_json(self) -> dict:
         if not self.run_json.exists():
             raise InputError(
                 f"{self.root}: not an output folder (no run.json); run 'h2g-points export' first"
             )
-        data = json.loads(self.run_json.read_text())
+        todo = f"run 'h2g-points export WORK --out {self.root}' again"
+        data = read_state_json(self.run_json, todo)
+        if not isinstance(data, dict) or not all(isinstance(data.get(k), str) for k in ("scene", "work")):
+            raise InputError(f'{self.run_json}: damaged, expected {{"scene": PATH, "work": PATH}}; {todo}')
+        return data
+
+    def read_binding(self) -> tuple[Path, Path]:
+        """(scene_dir, work_dir) of this output folder."""
+        data = self.read_run_json()
         return Path(data["scene"]), Path(data["work"])

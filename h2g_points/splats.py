@@ -59,6 +59,13 @@ class Splats:
             ok &= torch.isfinite(t.reshape(len(self), -1)).all(dim=1)
         return ok
 
+    def digest(self) -> str:
+        """A short content hash of the five arrays (float32, as saved): the id of these splats that
+        later stages record (features trained on them, exports made from them)."""
+        from h2g_points.utils.io import array_digest
+
+        return array_digest(*(getattr(self, f).detach().cpu().numpy().astype(np.float32) for f in _FIELDS))
+
     def save(self, path: str | os.PathLike, **extra: np.ndarray) -> Path:
         from h2g_points.utils.io import atomic_savez
 

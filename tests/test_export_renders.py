@@ -158,7 +158,8 @@ def test_held_out_views_only_from_the_cli(rendered):
         text=True,
     )
     assert r.returncode == 0, r.stderr
-    assert sorted(p.name for p in OutDir(out).renders_dir.iterdir()) == ["frame_0000"]  # the held-out view
+    views = sorted(p.name for p in OutDir(out).renders_dir.iterdir() if p.is_dir())
+    assert views == ["frame_0000"]  # the held-out view (beside renders/manifest.json)
     r = subprocess.run(
         [sys.executable, "-m", "h2g_points", "render-levels", str(root / "nope")],
         capture_output=True,

@@ -31,6 +31,13 @@ from h2g_points.errors import InputError
 from h2g_points.export.hierarchy import GroupTree, build_hierarchy, first_levels
 from h2g_points.export.levels import labels_from_cuts, level_scores, supervision_cuts
 from h2g_points.export.linkage import linkage_tree
+from h2g_points.export.manifest import (
+    ExportStage,
+    check_features_splats,
+    content_id,
+    export_fingerprint,
+    npz_digest,
+)
 from h2g_points.export.ply import write_points_ply
 from h2g_points.export.propagate import propagate_groups
 from h2g_points.layout import OutDir, WorkDir
@@ -198,7 +205,24 @@ def _colors_uint8(colors: np.ndarray) -> np.ndarray:
 
 
 def export_work(work: str | os.PathLike, out: str | os.PathLike, cfg=None) -> ExportResult:
-    """Cluster the work folder's per-splat features and write ``OUT/export/`` (see module doc)."""
+    """Cluster the work folder's per-splat features and write ``OUT/export/`` (see module doc).
+
+    The files are written into a staging folder beside ``OUT/export`` and swapped in at the end with
+    their manifest (:mod:`h2g_points.export.manifest`): a failed or killed export leaves the previous
+    export whole. The output folder is checked for writing before the clustering starts.
+    """
+    from h2g_points.utils.io import check_writable
+
+    check_writable(OutDir(out).root)
+    stages: list[ExportStage] = []
+    try:
+        return _export_work(work, out, cfg, stages)
+    finally:
+        for st in stages:
+            st.discard()
+
+
+def _export_work(work, out, cfg, stages: list) -> ExportResult:
     from h2g_points.config import Config, apply_num_threads, save_config, to_dict
     from h2g_points.splats import Splats
     from h2g_points.utils.io import atomic_savez, atomic_write_json
@@ -214,6 +238,7 @@ def export_work(work: str | os.PathLike, out: str | os.PathLike, cfg=None) -> Ex
     n = len(splats)
     if n == 0:
         raise InputError(f"{w.splats_file}: the splat file holds no splats")
+    check_features_splats(w.features_file, w.splats_file, splats)
     feats = load_features(w.features_file, n)
     means = splats.means.numpy().astype(np.float32)
     colors = splats.colors.numpy()
@@ -265,6 +290,9 @@ def export_work(work: str | os.PathLike, out: str | os.PathLike, cfg=None) -> Ex
         labels = tree.level_labels(ecfg.levels, rule, ecfg.level_eps)
     bands = tree.level_bands(ecfg.levels, ecfg.level_eps) if rule == "eps" else None
     t2 = time.perf_counter()
+    cid = content_id(labels, tree.leaf, tree.parent, names)
+    st = ExportStage(o)  # OUT/.export.new-<pid>.tmp: the files go there, then it replaces OUT/export
+    stages.append(st)
 
     xyz = means[exported]
     rgb = _colors_uint8(colors[exported])
@@ -276,22 +304,26 @@ def export_work(work: str | os.PathLike, out: str | os.PathLike, cfg=None) -> Ex
     }
     comments = [
         f"h2g_points export; levels {', '.join(names)} (level_0 coarsest); -1 = unassigned; "
-        "propagated = 1: labels taken from clustered neighbours (no supervised ray saw the splat)"
+        "propagated = 1: labels taken from clustered neighbours (no supervised ray saw the splat)",
+        f"content_id {cid}",
     ]
     props = {f"level_{k}": lab[:, k].astype(np.int32) for k in range(ecfg.levels)}
     props["splat_index"] = index
     props.update(extra)
-    write_points_ply(o.points_levels, xyz, rgb, props, comments=comments)
+    write_points_ply(st.points_levels, xyz, rgb, props, comments=comments)
     for k in range(ecfg.levels):
         write_points_ply(
-            o.level_ply(k),
+            st.level_ply(k),
             xyz,
             group_colors(lab[:, k]),
             {f"level_{k}": lab[:, k].astype(np.int32), "splat_index": index, **extra},
-            comments=[f"h2g_points export; level {k} ({names[k]}) coloured by group; -1 = unassigned"],
+            comments=[
+                f"h2g_points export; level {k} ({names[k]}) coloured by group; -1 = unassigned",
+                f"content_id {cid}",
+            ],
         )
     atomic_savez(
-        o.features,
+        st.features,
         tangent=tangent,
         labels=labels,
         leaf=tree.leaf,
@@ -303,6 +335,7 @@ def export_work(work: str | os.PathLike, out: str | os.PathLike, cfg=None) -> Ex
         curvature=np.float32(feats.curvature),
         variant=np.array(feats.variant),
         level_names=np.array(names),
+        content_id=np.array(cid),
     )
     t3 = time.perf_counter()
     seconds = {"load": t1 - t0, "hierarchy": t2 - t1, "write": t3 - t2}
@@ -322,8 +355,12 @@ def export_work(work: str | os.PathLike, out: str | os.PathLike, cfg=None) -> Ex
         settings=to_dict(ecfg),
         seed=cfg.seed,
         seconds={k: round(v, 3) for k, v in seconds.items()},
+        content_id=cid,
     )
-    atomic_write_json(o.hierarchy_json, doc)
-    save_config(cfg, o.export_dir / "config.yaml")
-    o.bind(scene_dir, w.root)
+    atomic_write_json(st.hierarchy_json, doc)
+    save_config(cfg, st.export_dir / "config.yaml")
+    inputs = {"splats": splats.digest(), "features": npz_digest(w.features_file)}
+    fingerprint = export_fingerprint(w, cfg, inputs).to_dict()
+    manifest = {"content_id": cid, "levels": int(ecfg.levels), "level_names": list(names), "num_splats": n}
+    st.commit({**manifest, **inputs, "fingerprint": fingerprint}, scene_dir, w.root)
     return ExportResult(out=o, tree=tree, labels=labels, names=names, exported=exported, seconds=seconds)

@@ -48,6 +48,7 @@ class ExportedGroups:
     nodes: list[dict]
     curvature: float
     variant: str
+    manifest: dict | None = None  # OUT/export/manifest.json
 
     @property
     def num_splats(self) -> int:
@@ -148,8 +149,12 @@ class ExportedGroups:
 
 
 def load_export(out: str | os.PathLike) -> ExportedGroups:
-    """Read ``OUT/export/features.npz`` and ``OUT/export/hierarchy.json``."""
+    """Read ``OUT/export/features.npz`` and ``OUT/export/hierarchy.json``, checked against the
+    export's manifest (:func:`h2g_points.export.manifest.read_export_manifest`)."""
+    from h2g_points.export.manifest import check_content_id, read_export_manifest
+
     o = OutDir(out)
+    manifest = read_export_manifest(o)
     for p in (o.features, o.hierarchy_json):
         if not p.exists():
             raise InputError(f"{p}: missing; run 'h2g-points export WORK --out {o.root}' first")
@@ -163,10 +168,13 @@ def load_export(out: str | os.PathLike) -> ExportedGroups:
     if missing:
         raise InputError(f"{o.features}: not an export feature file, missing {', '.join(missing)}")
     try:
-        doc = json.loads(o.hierarchy_json.read_text())
+        doc = json.loads(o.hierarchy_json.read_text(encoding="utf-8"))
         nodes = doc["nodes"]
-    except (json.JSONDecodeError, KeyError) as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as exc:
         raise InputError(f"{o.hierarchy_json}: not a hierarchy file ({type(exc).__name__}: {exc})") from None
+    cid = arrays.get("content_id")
+    check_content_id(o.features, None if cid is None else str(cid), manifest, o)
+    check_content_id(o.hierarchy_json, doc.get("content_id"), manifest, o)
     labels = arrays["labels"].astype(np.int32)
     if labels.ndim != 2 or labels.shape[0] != arrays["tangent"].shape[0]:
         raise InputError(
@@ -187,6 +195,7 @@ def load_export(out: str | os.PathLike) -> ExportedGroups:
         nodes=nodes,
         curvature=float(arrays.get("curvature", 1.0)),
         variant=str(arrays.get("variant", "hyperbolic")),
+        manifest=manifest,
     )
 
 

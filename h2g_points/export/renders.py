@@ -52,13 +52,26 @@ def select_views(scene, which: str) -> list:
 
 
 def render_levels(out: str | os.PathLike, cfg=None, views: str = "all") -> list[Path]:
-    """Write every view's label maps and overlays under ``OUT/renders/`` (see module doc)."""
+    """Write every view's label maps and overlays under ``OUT/renders/`` (see module doc).
+
+    ``OUT/renders`` is rebuilt as a unit (:class:`h2g_points.export.manifest.RendersStage`): views
+    rendered earlier from the same export with the same settings are kept (and not rendered again),
+    the others are dropped, and the new folder replaces the old one at the end. The export must be
+    whole and made from the work folder's current splats."""
     from h2g_points.config import Config, apply_num_threads
+    from h2g_points.export.manifest import (
+        RendersStage,
+        check_export_inputs,
+        read_renders_manifest,
+        render_fingerprint,
+        reusable_views,
+    )
     from h2g_points.export.query import load_export
     from h2g_points.layout import OutDir, WorkDir
     from h2g_points.scene import load_scene
     from h2g_points.splats import Splats
-    from h2g_points.utils.io import atomic_write_image
+    from h2g_points.utils.io import atomic_write_image, check_writable
+    from h2g_points.utils.log import note
     from h2g_points.utils.progress import progress
 
     cfg = cfg or Config()
@@ -66,6 +79,7 @@ def render_levels(out: str | os.PathLike, cfg=None, views: str = "all") -> list[
     o = OutDir(out)
     scene_dir, work = o.read_binding()
     exported = load_export(o.root)
+    check_export_inputs(exported.manifest, WorkDir(work), o)
     splats = Splats.load(WorkDir(work).splats_file)
     if len(splats) != exported.num_splats:
         raise InputError(
@@ -75,6 +89,23 @@ def render_levels(out: str | os.PathLike, cfg=None, views: str = "all") -> list[
     chosen = select_views(scene, views)
     if not chosen:
         raise InputError(f"--views {views}: the scene at {scene_dir} has no such views")
+    check_writable(o.renders_dir, "renders folder")
+    fp = render_fingerprint(cfg, exported.manifest["content_id"], scene)
+    kept = reusable_views(o, fp)
+    todo = [v for v in chosen if v.stem not in kept]
+    if len(todo) < len(chosen):
+        note(
+            f"render-levels: {len(chosen) - len(todo)} of {len(chosen)} views already rendered from this export, reused"
+        )
+    written = [
+        p
+        for v in chosen
+        for k in range(exported.num_levels)
+        for p in (o.render_label(v.stem, k), o.render_overlay(v.stem, k))
+    ]
+    listed = read_renders_manifest(o)
+    if not todo and listed is not None and len(listed["views"]) == len(kept):
+        return written  # OUT/renders is current: nothing to render, nothing stale
     # splats left out of the export (non-finite) cannot be rendered; they get no label
     keep = exported.exported
     if not keep.all():
@@ -83,15 +114,20 @@ def render_levels(out: str | os.PathLike, cfg=None, views: str = "all") -> list[
         labels = exported.labels[index]
     else:
         labels = exported.labels
-    written: list[Path] = []
-    for view in progress(chosen, desc="render-levels"):
-        maps = render_view_levels(splats, labels, view, cfg.export)
-        image = view.image
-        for k in range(maps.shape[0]):
-            written.append(atomic_write_image(o.render_label(view.stem, k), maps[k]))
-            written.append(
+    stage = RendersStage(o)  # OUT/.renders.new-<pid>.tmp, swapped in for OUT/renders at the end
+    try:
+        for stem, files in kept.items():
+            stage.reuse(stem, files)
+        for view in progress(todo, desc="render-levels"):
+            maps = render_view_levels(splats, labels, view, cfg.export)
+            image = view.image
+            for k in range(maps.shape[0]):
+                atomic_write_image(stage.label(view.stem, k), maps[k])
                 atomic_write_image(
-                    o.render_overlay(view.stem, k), overlay(image, maps[k], cfg.export.overlay_opacity)
+                    stage.overlay(view.stem, k), overlay(image, maps[k], cfg.export.overlay_opacity)
                 )
-            )
+            stage.done(view.stem)
+        stage.commit(fp)
+    finally:
+        stage.discard()
     return written

@@ -59,11 +59,14 @@ class LabelledCloud:
 
 
 def load_cloud(out: str | os.PathLike) -> LabelledCloud:
+    from h2g_points.export.manifest import check_content_id, ply_content_id, read_export_manifest
     from h2g_points.export.ply import read_points_ply
 
     o = OutDir(out)
     if not o.points_levels.exists():
         raise InputError(f"{o.points_levels}: missing; run 'h2g-points export WORK --out {o.root}' first")
+    manifest = read_export_manifest(o)
+    check_content_id(o.points_levels, ply_content_id(o.points_levels), manifest, o)
     v = read_points_ply(o.points_levels)
     levels = sorted(int(k.split("_", 1)[1]) for k in v if k.startswith("level_") and k[6:].isdigit())
     if not levels or levels != list(range(len(levels))):
@@ -71,7 +74,11 @@ def load_cloud(out: str | os.PathLike) -> LabelledCloud:
     names = [f"level_{k}" for k in levels]
     sizes: dict[int, int] = {}
     if o.hierarchy_json.exists():
-        doc = json.loads(o.hierarchy_json.read_text())
+        try:
+            doc = json.loads(o.hierarchy_json.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise InputError(f"{o.hierarchy_json}: not a hierarchy file ({type(exc).__name__})") from None
+        check_content_id(o.hierarchy_json, doc.get("content_id"), manifest, o)
         names = list(doc.get("levels", names))[: len(levels)]
         sizes = {int(n["id"]): int(n["size"]) for n in doc.get("nodes", [])}
     return LabelledCloud(
@@ -314,7 +321,7 @@ def take_screenshots(
     open3d was not).
     """
     from h2g_points.export import splat_pictures as sp
-    from h2g_points.utils.io import atomic_write_image
+    from h2g_points.utils.io import atomic_write_image, check_writable
 
     if renderer not in RENDERERS:
         raise InputError(f"--renderer: expected one of {', '.join(RENDERERS)}, got {renderer!r}")
@@ -322,6 +329,9 @@ def take_screenshots(
     for p in paths.values():
         if p.suffix.lower() != ".png":
             raise InputError(f"--screenshot {p}: expected a .png file name")
+        if p.is_dir():
+            raise InputError(f"--screenshot {p}: expected a file name, found a folder")
+        check_writable(p.parent, "folder for the picture")
     width, height = _check_size(size)
     cloud = load_cloud(out)
     for level in paths:
@@ -403,6 +413,9 @@ def turntable(
         raise InputError(f"--frames: expected 1..3600 frames, got {frames}")
     if Path(folder).exists() and not Path(folder).is_dir():
         raise InputError(f"--turntable {folder}: expected a folder, found a file")
+    from h2g_points.utils.io import check_writable
+
+    check_writable(folder, "turntable folder")
     cloud = load_cloud(out)
     ViewerState(cloud, level)  # validates the level
     scene = sp.load_splat_scene(out, cloud, show_floaters=show_floaters)

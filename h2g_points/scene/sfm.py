@@ -191,6 +191,9 @@ def reconstruct(
             f"SCENE_DIR {scene_dir}: already exists and is not empty; pass --overwrite to replace it"
         )
     _check_photos(photos_dir, names)
+    from h2g_points.utils.io import check_writable
+
+    check_writable(scene_dir.parent, "folder for the scene")  # the scene is made beside it, then moved
 
     scene_dir.parent.mkdir(parents=True, exist_ok=True)
     _remove_stale_tmp(scene_dir)

@@ -485,6 +485,9 @@ def make_synthetic_scene(
 
     t0 = time.perf_counter()
     scene_dir, p = _check_args(scene_dir, preset, seed, views, size, oracle_seed, overwrite)
+    from h2g_points.utils.io import check_writable
+
+    check_writable(scene_dir.parent, "folder for the scene")  # the scene is made beside it, then moved
     damage = OracleDamage() if damage is None else damage
     damage.validate()
     if antialias is not None and not 1 <= antialias <= 8:

@@ -8,13 +8,11 @@ from pathlib import Path
 import torch
 
 from h2g_points.errors import InputError
-from h2g_points.utils.io import atomic_path
+from h2g_points.utils.io import atomic_torch_save
 
 
 def save_checkpoint(path: str | os.PathLike, state: dict) -> Path:
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
-    return Path(path)
+    return atomic_torch_save(path, state)
 
 
 def load_checkpoint(path: str | os.PathLike, kind: str) -> dict:
