@@ -26,6 +26,28 @@ def add_config_args(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def add_resume_args(parser: argparse.ArgumentParser) -> None:
+    """``--resume`` and ``--fresh`` of the verbs that train. Without either, a rerun continues from
+    the last checkpoint of a stage whose settings and inputs are unchanged, reuses finished stages,
+    and restarts (with one log line naming the change) a stage whose settings or inputs changed."""
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the checkpoints and reuse finished stages; an error if a setting or input "
+        "of a stage changed since (the default restarts that stage)",
+    )
+    group.add_argument(
+        "--fresh", action="store_true", help="start every stage over (checkpoints and outputs are replaced)"
+    )
+
+
+def resume_mode(args: argparse.Namespace) -> str:
+    if getattr(args, "fresh", False):
+        return "fresh"
+    return "resume" if getattr(args, "resume", False) else "auto"
+
+
 def add_scene_args(parser: argparse.ArgumentParser) -> None:
     """Scene-loading shortcuts for verbs that read a COLMAP scene (they set ``scene.*`` config keys)."""
     parser.add_argument(

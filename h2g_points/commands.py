@@ -5,14 +5,12 @@ from __future__ import annotations
 
 
 def register(sub) -> None:
-    from h2g_points.cli_args import add_config_args, add_scene_args
+    from h2g_points.cli_args import add_config_args, add_resume_args, add_scene_args
 
     p = sub.add_parser("run", help="supervise, train, export and render levels in one go")
     p.add_argument("scene", metavar="SCENE", help="scene folder (images/ and sparse/0/)")
     p.add_argument("--out", required=True, metavar="OUT", help="output folder (the work folder is OUT/work)")
-    p.add_argument(
-        "--resume", action="store_true", help="reuse finished stages and continue from checkpoints"
-    )
+    add_resume_args(p)
     add_config_args(p)
     add_scene_args(p)
     p.set_defaults(func=_run)
@@ -27,12 +25,12 @@ def register(sub) -> None:
 
 
 def _run(args) -> int:
-    from h2g_points.cli_args import config_from_args
+    from h2g_points.cli_args import config_from_args, resume_mode
 
     cfg = config_from_args(args)
     from h2g_points.pipeline import run_all
 
-    run_all(args.scene, args.out, cfg, resume=args.resume)
+    run_all(args.scene, args.out, cfg, resume=resume_mode(args))
     return 0
 
 

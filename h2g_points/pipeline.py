@@ -24,27 +24,43 @@ from h2g_points.config import apply_num_threads, load_config
 from h2g_points.layout import OutDir, WorkDir
 
 
-def run_all(scene_dir, out_dir, cfg, resume: bool = False) -> dict:
-    """Supervision, both training stages, export and per-view renders into ``OUT`` (work: OUT/work)."""
+def run_all(scene_dir, out_dir, cfg, resume: bool | str = "auto") -> dict:
+    """Supervision, both training stages, export and per-view renders into ``OUT`` (work: OUT/work).
+
+    ``resume`` as in :func:`h2g_points.train.pipeline.train` (``"auto"``, ``"resume"``, ``"fresh"``;
+    ``True`` is ``"resume"``). Except with ``"fresh"``, an export whose settings and inputs are
+    unchanged is reused, and so are the renders made from it.
+    """
+    from h2g_points.export.manifest import export_fingerprint, export_is_current
     from h2g_points.export.pipeline import export_work
     from h2g_points.export.renders import render_levels
     from h2g_points.supervision.pipeline import supervise_scene
     from h2g_points.train.pipeline import train
+    from h2g_points.train.resume import check_mode
+    from h2g_points.utils.io import check_writable
+    from h2g_points.utils.log import note
 
+    mode = check_mode({True: "resume", False: "auto"}.get(resume, resume))
     scene_dir = Path(scene_dir)
     out = OutDir(out_dir)
     work = WorkDir(out.root / "work")
+    check_writable(out.root)
     timings = {}
     t0 = time.perf_counter()
     supervise_scene(scene_dir, work.root, cfg)
     timings["supervise_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    reports = train(scene_dir, work.root, cfg, stage="all", resume=resume)
+    reports = train(scene_dir, work.root, cfg, stage="all", resume=mode)
     timings["train_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    export_work(work.root, out.root, cfg)
+    if mode != "fresh" and export_is_current(out, export_fingerprint(work, cfg)):
+        note(f"export: {out.export_dir} was made with the same settings and inputs, reused")
+    else:
+        export_work(work.root, out.root, cfg)
     timings["export_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    if mode == "fresh" and out.renders_dir.exists():
+        shutil.rmtree(out.renders_dir)
     render_levels(out.root, cfg, views="all")
     timings["render_levels_s"] = time.perf_counter() - t0
     work.update_meta(timings=timings)
@@ -70,7 +86,10 @@ def run_demo(out_dir="h2g_demo", quick: bool = False, cfg=None) -> Path:
     apply_num_threads(cfg)
     spec = DEMO_SCENES[variant]
     out = OutDir(out_dir)
-    out.root.mkdir(parents=True, exist_ok=True)
+    from h2g_points.utils.io import check_writable, make_dirs
+
+    check_writable(out.root)
+    make_dirs(out.root)
     scene_dir = out.root / "scene"
     timings: dict[str, float] = {}
 
@@ -88,7 +107,7 @@ def run_demo(out_dir="h2g_demo", quick: bool = False, cfg=None) -> Path:
         )
     timings["synth_s"] = time.perf_counter() - t0
 
-    reports = run_all(scene_dir, out.root, cfg, resume=True)
+    reports = run_all(scene_dir, out.root, cfg, resume="auto")
     timings.update(reports.get("timings", {}))
 
     t0 = time.perf_counter()

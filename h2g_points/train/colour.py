@@ -89,6 +89,7 @@ class ColourTrainer:
         self.generator = torch.Generator().manual_seed(cfg.seed + 10)
         self.iteration = 0
         self.history: list[dict] = []
+        self.fingerprint = None  # h2g_points.utils.fingerprint.Fingerprint of the run (train.resume)
         self._set_params(
             {
                 "means": splats.means.detach().float().clone(),
@@ -252,6 +253,7 @@ class ColourTrainer:
             "generator": self.generator.get_state(),
             "history": self.history,
             "extent": self.extent,
+            "fingerprint": None if self.fingerprint is None else self.fingerprint.to_dict(),
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -348,16 +350,33 @@ class ColourTrainer:
 
 
 def train_colour(
-    scene, work: WorkDir, splats: Splats, cfg, resume: bool = False, stop_at: int | None = None
+    scene,
+    work: WorkDir,
+    splats: Splats,
+    cfg,
+    resume: bool = False,
+    stop_at: int | None = None,
+    *,
+    state: dict | None = None,
+    fingerprint=None,
 ) -> ColourTrainer:
-    """Run stage 1 and write ``WORK/colour/splats.npz`` (with the held-out PSNR in its trainer)."""
+    """Run stage 1 and write ``WORK/colour/splats.npz`` (with the held-out PSNR in its trainer).
+
+    Continues from ``state`` (a loaded checkpoint), or with ``resume`` from ``WORK/colour/checkpoint.pt``
+    when there is one; ``fingerprint`` (:mod:`h2g_points.train.resume`) goes into the checkpoints and
+    the splat file.
+    """
     trainer = ColourTrainer(scene, work, splats, cfg)
-    if resume and work.colour_checkpoint.exists():
-        trainer.load_state_dict(load_checkpoint(work.colour_checkpoint, "colour"))
+    trainer.fingerprint = fingerprint
+    if state is None and resume and work.colour_checkpoint.exists():
+        state = load_checkpoint(work.colour_checkpoint, "colour")
+    if state is not None:
+        trainer.load_state_dict(state)
     if trainer.iteration == 0:
         trainer.initial_metrics = trainer.evaluate()
     trainer.train(stop_at=stop_at)
     if trainer.iteration >= cfg.colour.iterations:
         trainer.metrics = trainer.evaluate()
-        trainer.splats().save(work.splats_file)
+        extra = {} if fingerprint is None else {"fingerprint": np.array(fingerprint.to_json())}
+        trainer.splats().save(work.splats_file, **extra)
     return trainer

@@ -174,10 +174,10 @@ class GroupingField(nn.Module):
             "variant": self.variant,
         }
 
-    def save_features(self, path: str | os.PathLike, lifted=None) -> Path:
+    def save_features(self, path: str | os.PathLike, lifted=None, **extra: np.ndarray) -> Path:
         """``features.npz``: ``tangent`` [N,D], ``u`` [N,d], ``curvature``, ``variant``, head weights;
         with ``lifted`` (:class:`~h2g_points.train.lift.LiftedFeatures`) also ``lifted`` [N,D] and
-        ``supervised_weight`` [N]."""
+        ``supervised_weight`` [N]; ``extra`` arrays as given (``splats_id``, ``fingerprint``)."""
         from h2g_points.utils.io import atomic_savez
 
         arrays = {
@@ -199,6 +199,7 @@ class GroupingField(nn.Module):
             arrays["pair_splat"] = lifted.pair_splat
             arrays["pair_leaf"] = lifted.pair_leaf
             arrays["pair_weight"] = lifted.pair_weight
+        arrays.update(extra)
         return atomic_savez(path, **arrays)
 
     @staticmethod

@@ -134,6 +134,7 @@ class GroupingTrainer:
         self.iteration = 0
         self.pools: list[RayPool] | None = None
         self.history: list[dict] = []
+        self.fingerprint = None  # h2g_points.utils.fingerprint.Fingerprint of the run (train.resume)
 
     # -- state ---------------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -147,6 +148,7 @@ class GroupingTrainer:
             "generator": self.generator.get_state(),
             "splats": _splats_signature(self.splats),
             "history": self.history,
+            "fingerprint": None if self.fingerprint is None else self.fingerprint.to_dict(),
         }
 
     def load_state_dict(self, state: dict, path) -> None:
@@ -278,18 +280,35 @@ class GroupingTrainer:
 
 
 def train_grouping(
-    scene, work: WorkDir, splats, cfg, resume: bool = False, stop_at: int | None = None
+    scene,
+    work: WorkDir,
+    splats,
+    cfg,
+    resume: bool = False,
+    stop_at: int | None = None,
+    *,
+    state: dict | None = None,
+    fingerprint=None,
 ) -> GroupingTrainer:
-    """Run stage 2 and write ``WORK/grouping/features.npz``; returns the trainer (its history and timings)."""
+    """Run stage 2 and write ``WORK/grouping/features.npz``; returns the trainer (its history and timings).
+
+    Continues from ``state`` (a loaded checkpoint), or with ``resume`` from
+    ``WORK/grouping/checkpoint.pt`` when there is one; ``fingerprint`` (:mod:`h2g_points.train.resume`)
+    goes into the checkpoints and the features file, with the id of the splats (``splats_id``).
+    """
     trainer = GroupingTrainer(scene, work, splats, cfg)
-    if resume and work.grouping_checkpoint.exists():
-        trainer.load_state_dict(
-            load_checkpoint(work.grouping_checkpoint, "grouping"), work.grouping_checkpoint
-        )
+    trainer.fingerprint = fingerprint
+    if state is None and resume and work.grouping_checkpoint.exists():
+        state = load_checkpoint(work.grouping_checkpoint, "grouping")
+    if state is not None:
+        trainer.load_state_dict(state, work.grouping_checkpoint)
     trainer.train(stop_at=stop_at)
     if trainer.iteration >= cfg.grouping.iterations:
         from h2g_points.train.lift import lift_to_splats
 
         lifted = lift_to_splats(trainer.field, splats, scene, work, cfg)
-        trainer.field.save_features(work.features_file, lifted=lifted)
+        extra = {"splats_id": np.array(splats.digest())}
+        if fingerprint is not None:
+            extra["fingerprint"] = np.array(fingerprint.to_json())
+        trainer.field.save_features(work.features_file, lifted=lifted, **extra)
     return trainer

@@ -4,7 +4,6 @@ timings written into the work folder (``h2g-points run``, the whole pipeline, is
 
 from __future__ import annotations
 
-import json
 import platform
 import time
 
@@ -29,35 +28,17 @@ def versions() -> dict:
     }
 
 
-def _stage_done(work: WorkDir, stage: str, cfg) -> bool:
-    if not work.meta_file.exists():
-        return False
-    meta = json.loads(work.meta_file.read_text())
-    done = meta.get("done", {}).get(stage)
-    from h2g_points.utils.io import settings_hash
-
-    return bool(done) and done == settings_hash(_stage_settings(cfg, stage))
+def _mark_done(work: WorkDir, stage: str, fp) -> None:
+    work.update_meta(done={stage: fp.hash}, fingerprints={stage: fp.to_dict()})
 
 
-def _stage_settings(cfg, stage: str) -> dict:
-    from h2g_points.config import to_dict
+def train(scene_dir, work_dir, cfg, stage: str = "all", resume: bool | str = "auto") -> dict:
+    """Run the colour stage, the grouping stage, or both; returns the stage reports.
 
-    d = to_dict(cfg)
-    keys = {
-        "colour": ("seed", "scene", "colour"),
-        "grouping": ("seed", "scene", "colour", "supervision", "grouping", "loss"),
-    }
-    return {k: d[k] for k in keys[stage]}
-
-
-def _mark_done(work: WorkDir, stage: str, cfg) -> None:
-    from h2g_points.utils.io import settings_hash
-
-    work.update_meta(done={stage: settings_hash(_stage_settings(cfg, stage))})
-
-
-def train(scene_dir, work_dir, cfg, stage: str = "all", resume: bool = False) -> dict:
-    """Run the colour stage, the grouping stage, or both; returns the stage reports."""
+    ``resume``: ``"auto"`` (reuse a finished stage, continue a checkpoint made with the same settings
+    and inputs, restart what changed: :mod:`h2g_points.train.resume`), ``"resume"`` (the same, but a
+    change is an error) or ``"fresh"`` (start over); ``True`` means ``"resume"``, ``False`` ``"auto"``.
+    """
     import torch
 
     from h2g_points.config import apply_num_threads, save_config
@@ -65,25 +46,51 @@ def train(scene_dir, work_dir, cfg, stage: str = "all", resume: bool = False) ->
     from h2g_points.splats import Splats
     from h2g_points.train.colour import train_colour
     from h2g_points.train.grouping import train_grouping
+    from h2g_points.train.resume import (
+        check_mode,
+        colour_fingerprint,
+        grouping_fingerprint,
+        grouping_settings,
+        plan_stage,
+        precheck_settings,
+    )
+    from h2g_points.utils.io import check_writable, remove_stale_tmp
 
     if stage not in ("all", "colour", "grouping"):
         raise InputError(f"--stage: expected all, colour or grouping, got {stage!r}")
+    mode = check_mode({True: "resume", False: "auto"}.get(resume, resume))
     apply_num_threads(cfg)
     torch.manual_seed(cfg.seed)
     scene = load_scene(scene_dir, cfg.scene)
+    check_train_views(scene, cfg)
     work = WorkDir(work_dir)
+    check_writable(work.root, "work folder")
+    work.check_scene(scene_dir)
+    colour_fp = colour_fingerprint(cfg, scene)
+    if mode == "resume":  # refuse changed settings before any work
+        if stage in ("all", "colour"):
+            precheck_settings("colour", colour_fp.settings, work.colour_checkpoint, work.splats_file)
+        if stage in ("all", "grouping"):
+            precheck_settings(
+                "grouping", grouping_settings(cfg), work.grouping_checkpoint, work.features_file
+            )
     work.bind_scene(scene_dir)
+    for folder in (work.root, work.colour_dir, work.grouping_dir):
+        remove_stale_tmp(folder)
     save_config(cfg, work.config_file)
     work.update_meta(versions=versions())
     reports: dict = {}
 
     if stage in ("all", "colour"):
-        if resume and work.splats_file.exists() and _stage_done(work, "colour", cfg):
+        plan = plan_stage(
+            "colour", colour_fp, work.splats_file, work.colour_checkpoint, mode, cfg.colour.iterations
+        )
+        if plan.action == "reuse":
             reports["colour"] = {"skipped": "finished earlier with the same settings"}
         else:
             t0 = time.perf_counter()
             init = init_splats(scene, cfg.scene, seed=cfg.seed)
-            trainer = train_colour(scene, work, init, cfg, resume=resume)
+            trainer = train_colour(scene, work, init, cfg, state=plan.state, fingerprint=colour_fp)
             metrics = getattr(trainer, "metrics", {})
             reports["colour"] = {
                 "seconds": time.perf_counter() - t0,
@@ -95,19 +102,28 @@ def train(scene_dir, work_dir, cfg, stage: str = "all", resume: bool = False) ->
                 "test_views": metrics.get("views"),
             }
             work.update_meta(timings={"colour_s": reports["colour"]["seconds"]}, colour=reports["colour"])
-            _mark_done(work, "colour", cfg)
+            _mark_done(work, "colour", colour_fp)
 
     if stage in ("all", "grouping"):
         if not work.splats_file.exists():
             raise InputError(
                 f"{work.splats_file}: no fitted splats; run 'h2g-points train --stage colour' first"
             )
-        if resume and work.features_file.exists() and _stage_done(work, "grouping", cfg):
+        splats = Splats.load(work.splats_file)
+        grouping_fp = grouping_fingerprint(cfg, scene, work, splats)
+        plan = plan_stage(
+            "grouping",
+            grouping_fp,
+            work.features_file,
+            work.grouping_checkpoint,
+            mode,
+            cfg.grouping.iterations,
+        )
+        if plan.action == "reuse":
             reports["grouping"] = {"skipped": "finished earlier with the same settings"}
         else:
             t0 = time.perf_counter()
-            splats = Splats.load(work.splats_file)
-            trainer = train_grouping(scene, work, splats, cfg, resume=resume)
+            trainer = train_grouping(scene, work, splats, cfg, state=plan.state, fingerprint=grouping_fp)
             seconds = time.perf_counter() - t0
             last = trainer.history[-1] if trainer.history else {}
             reports["grouping"] = {
@@ -119,5 +135,14 @@ def train(scene_dir, work_dir, cfg, stage: str = "all", resume: bool = False) ->
                 "final": last,
             }
             work.update_meta(timings={"grouping_s": seconds}, grouping=reports["grouping"])
-            _mark_done(work, "grouping", cfg)
+            _mark_done(work, "grouping", grouping_fp)
     return reports
+
+
+def check_train_views(scene, cfg) -> None:
+    """Training needs at least one training view: a scene whose every view is held out is an error."""
+    if not scene.train_views:
+        raise InputError(
+            f"scene {scene.root}: no training view: {len(scene.views)} view(s), and scene.holdout_every="
+            f"{cfg.scene.holdout_every} holds out view 0; set scene.holdout_every=0 to train on every view"
+        )
