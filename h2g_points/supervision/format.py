@@ -69,14 +69,28 @@ class ImageSupervision:
         )
 
 
+def _json_field(arrays: dict, name: str, path: Path) -> dict:
+    if name not in arrays:
+        return {}
+    try:
+        return json.loads(str(arrays[name]))
+    except ValueError:
+        raise InputError(
+            f"{path}: damaged supervision file ('{name}' is not JSON); run 'h2g-points supervise' again"
+        ) from None
+
+
 def load_supervision(path: str | os.PathLike) -> ImageSupervision:
     """Read ``WORK/supervision/<stem>.npz``; a malformed file is an InputError naming it."""
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{path}: not a readable supervision file ({exc})") from None
+    except Exception as exc:  # 0 bytes, truncated: EOFError, zipfile.BadZipFile, zlib.error, ...
+        msg = f"{type(exc).__name__}: {exc}".splitlines()[0]
+        raise InputError(
+            f"{path}: not a readable supervision file ({msg}); run 'h2g-points supervise' again to rebuild it"
+        ) from None
     need = ("leaf_labels", "parents", "roots", "depths")
     missing = [k for k in need if k not in arrays]
     if missing:
@@ -87,9 +101,9 @@ def load_supervision(path: str | os.PathLike) -> ImageSupervision:
         roots=arrays["roots"].astype(np.int32),
         depths=arrays["depths"].astype(np.int32),
         heights=arrays["heights"].astype(np.float32) if "heights" in arrays else None,
-        settings=json.loads(str(arrays["settings"])) if "settings" in arrays else {},
+        settings=_json_field(arrays, "settings", path),
         settings_hash=str(arrays["settings_hash"]) if "settings_hash" in arrays else "",
-        stats=json.loads(str(arrays["stats"])) if "stats" in arrays else {},
+        stats=_json_field(arrays, "stats", path),
     )
     L, N = sup.n_leaves, sup.n_nodes
     if sup.leaf_labels.ndim != 2 or N < L or sup.depths.shape != (N,):

@@ -95,8 +95,17 @@ def cached_hash(path: Path) -> str | None:
     try:
         with np.load(path, allow_pickle=False) as data:
             return str(data["settings_hash"]) if "settings_hash" in data.files else None
-    except (OSError, ValueError, KeyError):
+    except Exception:  # a 0-byte or truncated file: zipfile, zlib and EOF errors
         return None
+
+
+def _cache_is_whole(path: Path) -> bool:
+    """Whether a supervision file reads back whole (every array, the forest checked)."""
+    try:
+        load_supervision(path)
+    except InputError:
+        return False
+    return True
 
 
 def _worker_init(threads: int) -> None:
@@ -141,10 +150,14 @@ def supervise_scene(scene_dir: str | os.PathLike, work_dir: str | os.PathLike, c
     apply_num_threads(cfg)
     scfg = getattr(cfg, "supervision", cfg)
     scene_cfg = getattr(cfg, "scene", None)
+    from h2g_points.utils.io import check_writable, remove_stale_tmp
+    from h2g_points.utils.log import note
+
     scene_dir = Path(scene_dir)
     work = WorkDir(work_dir)
-    work.bind_scene(scene_dir)
-    scene = load_scene(scene_dir, scene_cfg)
+    check_writable(work.root, "work folder")
+    work.check_scene(scene_dir)
+    scene = load_scene(scene_dir, scene_cfg)  # checked before anything is written
     views = scene.views if scfg.views == "all" else scene.train_views
     if not views:
         raise InputError(f"{scene_dir}: no views to supervise (supervision.views={scfg.views!r})")
@@ -170,6 +183,9 @@ def supervise_scene(scene_dir: str | os.PathLike, work_dir: str | os.PathLike, c
 
         load_dino(scfg.dino_checkpoint, scfg.model_device)
 
+    work.bind_scene(scene_dir)
+    for folder in (work.root, work.supervision_dir, work.preview_dir):
+        remove_stale_tmp(folder)
     paths, todo = [], []
     reused = 0
     for v in views:
@@ -177,7 +193,9 @@ def supervise_scene(scene_dir: str | os.PathLike, work_dir: str | os.PathLike, c
         settings = image_settings(scfg, v, scene_dir)
         h = settings_hash(settings)
         paths.append(out)
-        if cached_hash(out) == h and (not scfg.preview or (work.preview_dir / f"{v.stem}.png").exists()):
+        if out.exists() and (cached_hash(out) is None or not _cache_is_whole(out)):
+            note(f"{out}: damaged (it does not read back whole), computing it again")
+        elif cached_hash(out) == h and (not scfg.preview or (work.preview_dir / f"{v.stem}.png").exists()):
             reused += 1
             continue
         todo.append((v, settings, h))
