@@ -74,6 +74,10 @@ def read_yaml(path: Path) -> dict:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""
         raise InputError(f"{path}: not valid YAML{where}: {getattr(exc, 'problem', exc)}") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(
+            f"{path}: expected a UTF-8 text file (YAML), found a byte that is not UTF-8 at offset {exc.start}"
+        ) from None
     except OSError as exc:
         raise InputError(f"{path}: cannot read config: {exc.strerror}") from None
     if data is None:

@@ -9,6 +9,9 @@ from h2g_points.config.export import ExportConfig
 from h2g_points.config.scene import SceneConfig
 from h2g_points.config.supervision import SupervisionConfig
 from h2g_points.config.train import ColourConfig, GroupingConfig, LossConfig
+from h2g_points.errors import InputError
+
+MAX_SEED = 2**31 - 1
 
 
 @dataclass
@@ -16,7 +19,8 @@ class Config:
     """The whole pipeline's settings."""
 
     seed: int = 0
-    """Seed of every random choice (ray sampling, initialisation, damage of oracle proposals)."""
+    """Seed of every random choice (ray sampling, initialisation, damage of oracle proposals);
+    0 .. 2**31 - 1 (the stages derive further seeds from it, and every generator takes those)."""
     num_threads: int = 0
     """Threads for torch and the C++ core; 0 keeps the library defaults (all cores)."""
     scene: SceneConfig = field(default_factory=SceneConfig)
@@ -26,3 +30,12 @@ class Config:
     loss: LossConfig = field(default_factory=LossConfig)
     export: ExportConfig = field(default_factory=ExportConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def validate(self) -> None:
+        if not 0 <= self.seed <= MAX_SEED:
+            raise InputError(f"config key 'seed': expected an integer in 0..{MAX_SEED}, got {self.seed}")
+        if not 0 <= self.num_threads <= 4096:
+            raise InputError(
+                f"config key 'num_threads': expected 0 (the library default) or a number of threads, "
+                f"got {self.num_threads}"
+            )

@@ -40,6 +40,37 @@ class ColourConfig:
     eval_every: int = 0
     """Report held-out PSNR every N iterations (0: at the end only)."""
 
+    def validate(self) -> None:
+        check_choices(self, "colour")
+        for name in ("iterations", "densify_every", "max_splats"):
+            if getattr(self, name) < 1:
+                raise InputError(f"config key 'colour.{name}': expected >= 1, got {getattr(self, name)}")
+        for name in ("densify_from", "densify_until", "checkpoint_every", "eval_every"):
+            if getattr(self, name) < 0:
+                raise InputError(f"config key 'colour.{name}': expected >= 0, got {getattr(self, name)}")
+        if not 0 < self.image_scale <= 1:
+            raise InputError(f"config key 'colour.image_scale': expected in (0, 1], got {self.image_scale}")
+        if not 0 <= self.ssim_weight <= 1:
+            raise InputError(f"config key 'colour.ssim_weight': expected in [0, 1], got {self.ssim_weight}")
+        for name in (
+            "lr_means",
+            "lr_scales",
+            "lr_quats",
+            "lr_opacities",
+            "lr_colors",
+            "densify_grad_threshold",
+        ):
+            if not getattr(self, name) > 0:
+                raise InputError(f"config key 'colour.{name}': expected > 0, got {getattr(self, name)}")
+        if self.densify_max_growth < 0:
+            raise InputError(
+                f"config key 'colour.densify_max_growth': expected >= 0, got {self.densify_max_growth}"
+            )
+        if not 0 <= self.prune_opacity < 1:
+            raise InputError(
+                f"config key 'colour.prune_opacity': expected in [0, 1), got {self.prune_opacity}"
+            )
+
 
 @dataclass
 class GroupingConfig:
@@ -105,6 +136,18 @@ class GroupingConfig:
                 raise InputError(f"config key 'grouping.{name}': expected >= 1, got {getattr(self, name)}")
         if self.splat_dim < 0:
             raise InputError(f"config key 'grouping.splat_dim': expected >= 0, got {self.splat_dim}")
+        for name in ("warmup", "pool_per_view", "checkpoint_every"):
+            if getattr(self, name) < 0:
+                raise InputError(f"config key 'grouping.{name}': expected >= 0, got {getattr(self, name)}")
+        for name in ("weight_decay", "grad_clip"):
+            if getattr(self, name) < 0:
+                raise InputError(f"config key 'grouping.{name}': expected >= 0, got {getattr(self, name)}")
+        if not 0 <= self.min_alpha <= 1:
+            raise InputError(f"config key 'grouping.min_alpha': expected in [0, 1], got {self.min_alpha}")
+        if not self.euclidean_temperature > 0:
+            raise InputError(
+                f"config key 'grouping.euclidean_temperature': expected > 0, got {self.euclidean_temperature}"
+            )
 
 
 @dataclass

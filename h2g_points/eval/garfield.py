@@ -319,6 +319,10 @@ def _read_json(path: Path):
         return json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as exc:
         raise InputError(f"{path}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(
+            f"{path}: expected UTF-8 JSON, found a byte that is not UTF-8 at offset {exc.start}"
+        ) from None
     except OSError as exc:
         raise InputError(f"{path}: cannot read: {exc.strerror}") from None
 
@@ -359,7 +363,10 @@ def read_query_set(folder: str | os.PathLike, colmap_from_garfield: np.ndarray |
     info = _read_json(info_path)
     if not isinstance(info, dict) or "click_position" not in info:
         raise InputError(f"{info_path}: expected an object with 'click_position' ([x, y] per view)")
-    clicks_raw = np.asarray(info["click_position"], dtype=np.float64) if info["click_position"] else None
+    try:
+        clicks_raw = np.asarray(info["click_position"], dtype=np.float64) if info["click_position"] else None
+    except (TypeError, ValueError):  # ragged lists, strings
+        clicks_raw = None
     if clicks_raw is None or clicks_raw.ndim not in (1, 2) or clicks_raw.shape[-1] != 2:
         raise InputError(f"{info_path}: click_position: expected [x, y] or a list of [x, y] per view")
     if clicks_raw.ndim == 1:
@@ -379,6 +386,22 @@ def read_query_set(folder: str | os.PathLike, colmap_from_garfield: np.ndarray |
     gt = _read_json(gt_path)
     if not isinstance(gt, dict) or not isinstance(gt.get("annotations"), list):
         raise InputError(f"{gt_path}: expected a COCO object with an 'annotations' list")
+    for key in ("categories", "images"):
+        if not isinstance(gt.get(key) or [], list) or not all(isinstance(e, dict) for e in gt.get(key) or []):
+            raise InputError(f"{gt_path}: {key}: expected a list of objects")
+    annotation_ids = []
+    for j, a in enumerate(gt["annotations"]):
+        try:
+            if not isinstance(a, dict) or any(
+                isinstance(a.get(k), bool) for k in ("image_id", "category_id")
+            ):
+                raise TypeError
+            annotation_ids.append((int(a["image_id"]), int(a["category_id"])))
+        except (KeyError, TypeError, ValueError):
+            raise InputError(
+                f"{gt_path}: annotations[{j}]: expected an object with integer image_id and category_id and "
+                f"a segmentation, got {json.dumps(a)[:60]}"
+            ) from None
     cat_names = {}
     for c in gt.get("categories", []) or []:
         try:
@@ -394,7 +417,7 @@ def read_query_set(folder: str | os.PathLike, colmap_from_garfield: np.ndarray |
 
     levels_raw = info.get("levels")
     if levels_raw is None:
-        level_ids = sorted({int(a.get("category_id", -1)) for a in gt["annotations"]})
+        level_ids = sorted({ci for _, ci in annotation_ids})
     else:
         if not isinstance(levels_raw, list):
             raise InputError(f"{info_path}: levels: expected a list of category ids or names")
@@ -416,7 +439,7 @@ def read_query_set(folder: str | os.PathLike, colmap_from_garfield: np.ndarray |
     for j, a in enumerate(gt["annotations"]):
         where = f"{gt_path}: annotations[{j}].segmentation"
         try:
-            vi, ci = int(a["image_id"]), int(a["category_id"])
+            vi, ci = annotation_ids[j]
             seg = a["segmentation"]
         except (KeyError, TypeError, ValueError):
             raise InputError(

@@ -142,14 +142,22 @@ def evaluate(
     if not out_dir.root.is_dir():
         raise InputError(f"OUT {out_dir.root}: no such folder")
     layout, gt_dir = _resolve_gt(gt)
+    work = None
     if render_fn is None:
         _, work = out_dir.read_binding()
+        if layout == "synthetic":  # the export's points are scored with the work folder's features
+            check_export_of_work(out_dir, WorkDir(work))
         render_fn = default_renderer(work, top_k=cfg.grouping.top_k)
+    from h2g_points.utils.io import check_writable
+
+    check_writable(out_dir.root)
     t0 = time.perf_counter()
     if layout == "synthetic":
+        if out_dir.run_json.exists():
+            check_gt_scene(gt_dir, out_dir.read_binding()[0], cfg.scene)
         metrics = _evaluate_synthetic(out_dir, gt_dir, ec, render_fn, cfg.seed, cfg.scene)
     else:
-        metrics = _evaluate_garfield(gt_dir, ec, render_fn, transform)
+        metrics = _evaluate_garfield(gt_dir, ec, render_fn, transform, work)
     metrics = {
         "out": str(out_dir.root.resolve()),
         "gt": str(gt_dir.resolve()),
@@ -163,7 +171,79 @@ def evaluate(
     return metrics
 
 
-def _evaluate_garfield(gt_dir: Path, ec, render_fn: RenderFn, transform) -> dict:
+def check_export_of_work(out: OutDir, work: WorkDir) -> None:
+    """The export must be whole, and made from the splats and features of the work folder (the
+    field that renders the feature maps)."""
+    from h2g_points.export.manifest import (
+        check_content_id,
+        check_export_inputs,
+        ply_content_id,
+        read_export_manifest,
+    )
+
+    manifest = read_export_manifest(out)
+    check_content_id(out.points_levels, ply_content_id(out.points_levels), manifest, out)
+    check_export_inputs(manifest, work, out, features=True)
+
+
+def _scene_views(scene_dir: Path, scene_cfg) -> dict:
+    import dataclasses
+
+    from h2g_points.scene import load_scene
+
+    scene = load_scene(scene_dir, dataclasses.replace(scene_cfg, max_side=0, downscale=1.0))
+    return {v.name: v for v in scene.views}
+
+
+def check_gt_scene(gt_dir: Path, out_scene: Path, scene_cfg) -> None:
+    """A synthetic ground truth must be of the scene the output was made from: the same view names,
+    sizes and camera poses (a copy of the scene elsewhere is fine); else one line saying what differs."""
+    gt_scene = gt_dir.parent
+    if gt_scene.resolve() == Path(out_scene).resolve() or not Path(out_scene).is_dir():
+        return  # the same folder, or the output's scene is gone: nothing to compare with
+    ours = _scene_views(Path(out_scene), scene_cfg)
+    theirs = _scene_views(gt_scene, scene_cfg)
+    head = f"--gt {gt_dir}: the ground truth is of scene {gt_scene}, the output of scene {out_scene}"
+    only = sorted(set(theirs) - set(ours))
+    if only:
+        raise InputError(
+            f"{head}; views {', '.join(only[:3])}{' ...' if len(only) > 3 else ''} are not in the latter"
+        )
+    for name, v in theirs.items():
+        w = ours[name]
+        if (v.width, v.height) != (w.width, w.height):
+            raise InputError(f"{head}; view {name} is {v.width}x{v.height} there, {w.width}x{w.height} here")
+        scale = max(1.0, float(np.abs(w.cam_from_world[:3, 3]).max()))
+        if not np.allclose(v.cam_from_world, w.cam_from_world, atol=1e-5 * scale):
+            raise InputError(f"{head}; view {name} has another camera pose there")
+
+
+def check_garfield_scene(sets, work: str | os.PathLike, min_share: float = 0.01) -> None:
+    """Every GARField query set must look at the splats of the work folder: some camera of it has at
+    least ``min_share`` of the splat centres in front of it and inside its picture."""
+    from h2g_points.eval.garfield import CAMERA_PATH, project
+    from h2g_points.splats import Splats
+
+    xyz = Splats.load(WorkDir(work).splats_file).means.numpy().astype(np.float64)
+    xyz = xyz[np.isfinite(xyz).all(axis=1)]
+    if not len(xyz):
+        return
+    for qs in sets:
+        best = 0.0
+        for cam in qs.cameras:
+            uv, z = project(xyz, cam.K, cam.cam_from_world)
+            inside = (
+                (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+            )
+            best = max(best, float(inside.mean()))
+        if best < min_share:
+            raise InputError(
+                f"--gt {qs.root}: no camera of {CAMERA_PATH} sees the splats of {work} (at most {100 * best:.2f}% "
+                "of them in view): the ground truth is of another scene, or the transform is wrong"
+            )
+
+
+def _evaluate_garfield(gt_dir: Path, ec, render_fn: RenderFn, transform, work=None) -> dict:
     from h2g_points.eval.garfield import read_query_sets, read_transform
 
     t = None
@@ -176,6 +256,8 @@ def _evaluate_garfield(gt_dir: Path, ec, render_fn: RenderFn, transform) -> dict
         if t.shape != (4, 4):
             raise InputError(f"transform: expected a 4x4 matrix, got shape {list(t.shape)}")
     sets = read_query_sets(gt_dir, t)
+    if work is not None:
+        check_garfield_scene(sets, work)
     thresholds = threshold_grid(ec.thresholds, ec.max_threshold)
     per_query, results, recalls = [], [], []
     total = sum(len(q.cameras) for q in sets)

@@ -14,6 +14,11 @@ Every registered image becomes a :class:`View`: an undistorted pinhole camera (`
 pixel centres at +0.5), resized by ``cfg.downscale`` and ``cfg.max_side``, with its image loaded
 lazily (see :mod:`h2g_points.scene.undistort`). Views are sorted by name; every ``holdout_every``-th
 one (index 0, N, 2N, ...) is held out for evaluation.
+
+Refused, naming the entry: an image name that is absolute or leaves ``images/`` (``../x.png``, or a
+link that resolves outside it; sub-folders inside ``images/`` are fine), a view smaller than
+``MIN_VIEW_SIDE`` (16) pixels on a side, and non-finite numbers in the model (camera parameters,
+poses, 3D points), in ``.bin`` as in ``.txt`` files.
 """
 
 from __future__ import annotations
@@ -31,6 +36,9 @@ from h2g_points.scene.undistort import ViewCamera, model_num_params, supported_m
 
 MODEL_FILES = ("cameras", "images", "points3D")
 RIG_FILES = ("rigs", "frames")
+MIN_VIEW_SIDE = 16
+"""Views smaller than this many pixels on a side (after ``scene.downscale`` and ``scene.max_side``)
+are refused: training renders them at half size, and a few pixels carry no grouping."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -286,7 +294,11 @@ def check_binary_model(sparse: Path) -> None:
                 f"(supported: {', '.join(supported_models())})"
             )
         n = model_num_params(name)
-        r.read(f"<{n}d", f"parameters of camera {cam_id}")
+        params = r.read(f"<{n}d", f"parameters of camera {cam_id}")
+        if not np.isfinite(params).all():
+            raise InputError(
+                f"{r.path}: camera {cam_id} has non-finite parameters {list(params)}; expected finite numbers"
+            )
         if w <= 0 or h <= 0 or w > 1 << 20 or h > 1 << 20:
             r.fail(f"camera {cam_id} has size {w}x{h}")
         camera_ids.add(cam_id)
@@ -323,7 +335,9 @@ def check_binary_model(sparse: Path) -> None:
     r = _Reader(sparse / "images.bin")
     image_ids = set()
     for _ in range(r.count(73, "images")):
-        image_id, *_pose, cam_id = r.read("<I7dI", "image record")
+        image_id, *pose, cam_id = r.read("<I7dI", "image record")
+        if not np.isfinite(pose).all():
+            raise InputError(f"{r.path}: image {image_id} has a non-finite pose; expected finite numbers")
         end = r.data.find(b"\0", r.pos)
         if end < 0:
             r.fail(f"name of image {image_id} is not terminated")
@@ -358,6 +372,18 @@ def check_binary_model(sparse: Path) -> None:
         pos += 8 * n_track
     r.pos = pos
     r.done()
+    if n_points:  # x, y, z and error of every record: one policy with points3D.txt (an error)
+        buf = np.frombuffer(data, dtype=np.uint8)
+        head = track_starts - 51
+        vals = buf[(head + 8)[:, None] + np.arange(24)].copy().view("<f8").reshape(n_points, 3)
+        err = buf[(head + 35)[:, None] + np.arange(8)].copy().view("<f8").reshape(n_points)
+        bad = ~(np.isfinite(vals).all(axis=1) & np.isfinite(err))
+        if bad.any():
+            first = int(buf[head[bad][0] + np.arange(8)].copy().view("<u8")[0])
+            raise InputError(
+                f"{r.path}: {int(bad.sum())} of {n_points} points have non-finite coordinates or errors "
+                f"(first: point {first}); expected finite numbers"
+            )
     if n_points and track_lens.sum():
         buf = np.frombuffer(data, dtype=np.uint8)
         starts = np.repeat(track_starts, track_lens) + 8 * (
@@ -510,6 +536,32 @@ def _points_of(rec) -> SparsePoints:
     return SparsePoints(xyz, rgb, err, tl, ids)
 
 
+def _image_path(images_dir: Path, images_real: Path, img, model_file: Path) -> Path:
+    """``images/<name>`` of a model's image; a name that is absolute or leaves ``images/`` (``..``,
+    or a link resolving outside it) is an error naming the entry."""
+    from pathlib import PurePosixPath, PureWindowsPath
+
+    name = img.name
+    pure = PurePosixPath(name)
+    if not name or pure.is_absolute() or PureWindowsPath(name).drive or ".." in pure.parts or "\0" in name:
+        raise InputError(
+            f"{model_file}: image {img.image_id} is named {name!r}; expected a relative path inside images/"
+        )
+    path = images_dir / name
+    try:
+        real = path.resolve()
+    except (OSError, RuntimeError):  # a link loop
+        raise InputError(
+            f"{model_file}: image {img.image_id} ({name!r}) is a link that does not resolve"
+        ) from None
+    if not real.is_relative_to(images_real):
+        raise InputError(
+            f"{model_file}: image {img.image_id} ({name!r}) leaves images/ (it resolves to {real}); "
+            "expected a file inside images/"
+        )
+    return path
+
+
 def load_scene(scene_dir: str | os.PathLike, cfg: SceneConfig | None = None) -> Scene:
     """Read a COLMAP scene folder into a :class:`Scene` (see the module docstring).
 
@@ -533,8 +585,9 @@ def load_scene(scene_dir: str | os.PathLike, cfg: SceneConfig | None = None) -> 
 
     skipped: list[str] = []
     entries = []
+    images_real = images_dir.resolve()
     for img in registered:
-        path = images_dir / img.name
+        path = _image_path(images_dir, images_real, img, model_file)
         if not path.is_file():
             if cfg.skip_missing:
                 skipped.append(img.name)
@@ -572,6 +625,12 @@ def load_scene(scene_dir: str | os.PathLike, cfg: SceneConfig | None = None) -> 
             probe = ViewCamera(cam, disk_size=disk)
             size = target_size(*probe.undistorted_size, downscale=cfg.downscale, max_side=cfg.max_side)
             cameras[key] = ViewCamera(cam, disk_size=disk, target_size=size)
+        vw, vh = cameras[key].size
+        if min(vw, vh) < MIN_VIEW_SIDE:
+            raise InputError(
+                f"{path}: the view is {vw}x{vh} pixels (a {disk[0]}x{disk[1]} photo after scene.downscale and "
+                f"scene.max_side); views must be at least {MIN_VIEW_SIDE}x{MIN_VIEW_SIDE}"
+            )
         index = len(views)
         is_train = not (cfg.holdout_every and index % cfg.holdout_every == 0)
         T = np.eye(4)
