@@ -78,7 +78,7 @@ class Splats:
         if not path.exists():
             raise InputError(f"{path}: no such splat file")
         try:
-            with np.load(path) as data:
+            with open(path, "rb") as f, np.load(f) as data:
                 missing = [f for f in _FIELDS if f not in data.files]
                 if missing:
                     raise InputError(f"{path}: not a splat file, missing arrays {', '.join(missing)}")

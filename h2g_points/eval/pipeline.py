@@ -142,22 +142,25 @@ def evaluate(
     if not out_dir.root.is_dir():
         raise InputError(f"OUT {out_dir.root}: no such folder")
     layout, gt_dir = _resolve_gt(gt)
-    work = None
+    # the ground truth first (cheap, and what is wrong most often), then the output and its work
+    sets = _read_garfield(gt_dir, transform) if layout == "garfield" else None
+    if layout == "synthetic" and out_dir.run_json.exists():
+        check_gt_scene(gt_dir, out_dir.read_binding()[0], cfg.scene)
     if render_fn is None:
         _, work = out_dir.read_binding()
         if layout == "synthetic":  # the export's points are scored with the work folder's features
             check_export_of_work(out_dir, WorkDir(work))
+        else:
+            check_garfield_scene(sets, work)
         render_fn = default_renderer(work, top_k=cfg.grouping.top_k)
     from h2g_points.utils.io import check_writable
 
     check_writable(out_dir.root)
     t0 = time.perf_counter()
     if layout == "synthetic":
-        if out_dir.run_json.exists():
-            check_gt_scene(gt_dir, out_dir.read_binding()[0], cfg.scene)
         metrics = _evaluate_synthetic(out_dir, gt_dir, ec, render_fn, cfg.seed, cfg.scene)
     else:
-        metrics = _evaluate_garfield(gt_dir, ec, render_fn, transform, work)
+        metrics = _evaluate_garfield(sets, ec, render_fn)
     metrics = {
         "out": str(out_dir.root.resolve()),
         "gt": str(gt_dir.resolve()),
@@ -243,7 +246,7 @@ def check_garfield_scene(sets, work: str | os.PathLike, min_share: float = 0.01)
             )
 
 
-def _evaluate_garfield(gt_dir: Path, ec, render_fn: RenderFn, transform, work=None) -> dict:
+def _read_garfield(gt_dir: Path, transform) -> list:
     from h2g_points.eval.garfield import read_query_sets, read_transform
 
     t = None
@@ -255,9 +258,10 @@ def _evaluate_garfield(gt_dir: Path, ec, render_fn: RenderFn, transform, work=No
         )
         if t.shape != (4, 4):
             raise InputError(f"transform: expected a 4x4 matrix, got shape {list(t.shape)}")
-    sets = read_query_sets(gt_dir, t)
-    if work is not None:
-        check_garfield_scene(sets, work)
+    return read_query_sets(gt_dir, t)
+
+
+def _evaluate_garfield(sets: list, ec, render_fn: RenderFn) -> dict:
     thresholds = threshold_grid(ec.thresholds, ec.max_threshold)
     per_query, results, recalls = [], [], []
     total = sum(len(q.cameras) for q in sets)

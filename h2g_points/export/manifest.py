@@ -40,6 +40,8 @@ from h2g_points.utils.io import (
     array_digest,
     atomic_write_json,
     link_or_copy,
+    read_npz,
+    remove_stale_tmp,
     settings_hash,
     staging_dir,
     swap_in,
@@ -62,9 +64,9 @@ def npz_digest(path: str | os.PathLike, skip: tuple[str, ...] = ("fingerprint",)
     """A content id of an .npz file: its arrays by name (``skip`` left out)."""
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as data:
-            names = sorted(n for n in data.files if n not in skip)
-            return array_digest(np.array(names), *(data[n] for n in names))
+        data = read_npz(path)
+        names = sorted(n for n in data if n not in skip)
+        return array_digest(np.array(names), *(data[n] for n in names))
     except Exception as exc:  # a damaged file
         raise InputError(f"{path}: cannot read ({type(exc).__name__}: {exc})") from None
 
@@ -72,7 +74,7 @@ def npz_digest(path: str | os.PathLike, skip: tuple[str, ...] = ("fingerprint",)
 def stored_string(path: Path, name: str) -> str | None:
     """A string array ``name`` of an .npz file (None when absent or unreadable)."""
     try:
-        with np.load(path, allow_pickle=False) as data:
+        with open(path, "rb") as f, np.load(f, allow_pickle=False) as data:
             return str(data[name]) if name in data.files else None
     except Exception:
         return None
@@ -129,6 +131,7 @@ class ExportStage(OutDir):
         super().__init__(out.root if isinstance(out, OutDir) else Path(out))
         object.__setattr__(self, "final", OutDir(self.root))
         object.__setattr__(self, "staging", staging_dir(self.root / "export", "new"))
+        remove_stale_tmp(self.root)  # run.json's of killed runs
 
     @property
     def export_dir(self) -> Path:
@@ -302,6 +305,7 @@ class RendersStage:
     def __init__(self, out: OutDir):
         self.out = out
         self.staging = staging_dir(out.renders_dir, "new")
+        remove_stale_tmp(out.renders_dir)
         self.views: dict[str, dict] = {}
 
     def label(self, stem: str, k: int) -> Path:

@@ -213,13 +213,16 @@ def export_work(work: str | os.PathLike, out: str | os.PathLike, cfg=None) -> Ex
     """
     from h2g_points.utils.io import check_writable
 
-    check_writable(OutDir(out).root)
+    root = check_writable(OutDir(out).root)
+    existed = root.exists()
     stages: list[ExportStage] = []
     try:
         return _export_work(work, out, cfg, stages)
     finally:
         for st in stages:
             st.discard()
+        if not existed and root.is_dir() and not any(root.iterdir()):
+            root.rmdir()  # a failed first export leaves no empty OUT behind
 
 
 def _export_work(work, out, cfg, stages: list) -> ExportResult:

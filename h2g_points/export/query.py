@@ -152,6 +152,7 @@ def load_export(out: str | os.PathLike) -> ExportedGroups:
     """Read ``OUT/export/features.npz`` and ``OUT/export/hierarchy.json``, checked against the
     export's manifest (:func:`h2g_points.export.manifest.read_export_manifest`)."""
     from h2g_points.export.manifest import check_content_id, read_export_manifest
+    from h2g_points.utils.io import read_npz
 
     o = OutDir(out)
     manifest = read_export_manifest(o)
@@ -159,8 +160,7 @@ def load_export(out: str | os.PathLike) -> ExportedGroups:
         if not p.exists():
             raise InputError(f"{p}: missing; run 'h2g-points export WORK --out {o.root}' first")
     try:
-        with np.load(o.features, allow_pickle=False) as data:
-            arrays = {k: np.asarray(data[k]) for k in data.files}
+        arrays = read_npz(o.features)
     except Exception as exc:
         raise InputError(f"{o.features}: cannot read ({type(exc).__name__}: {exc})") from None
     need = ("tangent", "labels", "leaf", "xyz", "exported", "level_names")

@@ -19,7 +19,7 @@ import numpy as np
 
 from h2g_points.errors import InputError
 from h2g_points.trees import ParentTree
-from h2g_points.utils.io import atomic_savez
+from h2g_points.utils.io import atomic_savez, read_npz
 
 
 @dataclass
@@ -84,8 +84,7 @@ def load_supervision(path: str | os.PathLike) -> ImageSupervision:
     """Read ``WORK/supervision/<stem>.npz``; a malformed file is an InputError naming it."""
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
+        arrays = read_npz(path)
     except Exception as exc:  # 0 bytes, truncated: EOFError, zipfile.BadZipFile, zlib.error, ...
         msg = f"{type(exc).__name__}: {exc}".splitlines()[0]
         raise InputError(

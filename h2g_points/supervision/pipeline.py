@@ -93,7 +93,7 @@ def cached_hash(path: Path) -> str | None:
     if not path.exists():
         return None
     try:
-        with np.load(path, allow_pickle=False) as data:
+        with open(path, "rb") as f, np.load(f, allow_pickle=False) as data:
             return str(data["settings_hash"]) if "settings_hash" in data.files else None
     except Exception:  # a 0-byte or truncated file: zipfile, zlib and EOF errors
         return None
@@ -157,6 +157,7 @@ def supervise_scene(scene_dir: str | os.PathLike, work_dir: str | os.PathLike, c
     work = WorkDir(work_dir)
     check_writable(work.root, "work folder")
     work.check_scene(scene_dir)
+    work.read_meta()  # a damaged meta.json is named before the work starts
     scene = load_scene(scene_dir, scene_cfg)  # checked before anything is written
     views = scene.views if scfg.views == "all" else scene.train_views
     if not views:

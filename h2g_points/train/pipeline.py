@@ -66,6 +66,7 @@ def train(scene_dir, work_dir, cfg, stage: str = "all", resume: bool | str = "au
     work = WorkDir(work_dir)
     check_writable(work.root, "work folder")
     work.check_scene(scene_dir)
+    work.read_meta()  # a damaged meta.json is named before anything is written
     colour_fp = colour_fingerprint(cfg, scene)
     if mode == "resume":  # refuse changed settings before any work
         if stage in ("all", "colour"):

@@ -28,11 +28,9 @@ import contextlib
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from h2g_points.errors import InputError
 from h2g_points.utils.fingerprint import Fingerprint, flatten, scene_inputs
-from h2g_points.utils.io import settings_hash
+from h2g_points.utils.io import read_npz, settings_hash
 from h2g_points.utils.log import note
 
 MODES = ("auto", "resume", "fresh")
@@ -88,10 +86,8 @@ def read_npz_fingerprint(path: Path) -> tuple[str, Fingerprint | None]:
     if not path.exists():
         return "missing", None
     try:
-        with np.load(path, allow_pickle=False) as data:
-            for name in data.files:  # read every array: a truncated member fails here, not later
-                data[name]
-            fp = Fingerprint.from_dict(data["fingerprint"]) if "fingerprint" in data.files else None
+        data = read_npz(path)  # every array: a truncated member fails here, not later
+        fp = Fingerprint.from_dict(data["fingerprint"]) if "fingerprint" in data else None
     except Exception:  # zip, zlib and format errors of a damaged file
         return "damaged", None
     return ("ok", fp) if fp is not None else ("legacy", None)

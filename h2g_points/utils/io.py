@@ -42,9 +42,18 @@ def _tmp_name(path: Path) -> Path:
     return path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
 
 
+_STAGING = re.compile(r"^\.(.+)\.[a-z]+-\d+\.tmp$")
+
+
+def user_path(path: str | os.PathLike) -> Path:
+    """``path`` with a staging folder (``.export.new-<pid>.tmp``) named as the folder it becomes."""
+    parts = [(_STAGING.match(p).group(1) if _STAGING.match(p) else p) for p in Path(path).parts]
+    return Path(*parts) if parts else Path(path)
+
+
 def write_error(path: str | os.PathLike, exc: OSError) -> InputError:
     """The one-line :class:`InputError` for an ``OSError`` met while writing ``path``."""
-    path = Path(path)
+    path = user_path(path)
     if exc.errno in _NO_SPACE:
         return InputError(f"{path.parent}: no space left on the device (while writing {path.name})")
     if exc.errno in _NOT_ALLOWED:
@@ -77,7 +86,8 @@ def check_writable(folder: str | os.PathLike, what: str = "output folder") -> Pa
         probe_in = probe_in.parent
     if probe_in.exists() and not probe_in.is_dir():
         where = "" if probe_in == folder else f" ({probe_in} is a file)"
-        raise InputError(f"{folder}: expected a {what}, found a file{where}")
+        article = "an" if what[:1] in "aeiou" else "a"
+        raise InputError(f"{folder}: expected {article} {what}, found a file{where}")
     probe = probe_in / f".h2g-write-probe.{os.getpid()}.tmp"
     try:
         fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
@@ -120,7 +130,7 @@ def remove_stale_tmp(folder: str | os.PathLike, recursive: bool = False) -> int:
     for root, _dirs, files in walk:
         for name in files:
             m = _TMP_FILE.match(name)
-            if m and not _pid_alive(int(m.group(1))):
+            if m and not _pid_alive(int(m.group(1))) and os.path.isfile(os.path.join(root, name)):
                 with contextlib.suppress(OSError):
                     os.unlink(os.path.join(root, name))
                     removed += 1
@@ -184,6 +194,13 @@ def atomic_savez(path: str | os.PathLike, compressed: bool = True, **arrays: Any
     buf = io.BytesIO()
     (np.savez_compressed if compressed else np.savez)(buf, **arrays)
     return atomic_write_bytes(path, buf.getvalue())
+
+
+def read_npz(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """Every array of an .npz file (no pickles), read through a file handle that is closed even when
+    the file is damaged (``np.load`` on a path leaks it then); a damaged file raises as numpy does."""
+    with open(path, "rb") as f, np.load(f, allow_pickle=False) as data:
+        return {name: data[name] for name in data.files}
 
 
 def atomic_torch_save(path: str | os.PathLike, obj: Any) -> Path:
