@@ -15,29 +15,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _reliability import leftovers, one_error_line
 
 from h2g_points.errors import InputError
 from h2g_points.layout import OutDir, WorkDir
 from h2g_points.utils import io as h2g_io
-
-
-def leftovers(root: Path) -> list[str]:
-    """Temporary files and staging folders under ``root`` (none may survive a run)."""
-    root = Path(root)
-    if not root.exists():
-        return []
-    return sorted(
-        str(p.relative_to(root))
-        for p in root.rglob("*")
-        if p.name.startswith(".") and (".tmp" in p.name or "probe" in p.name)
-    )
-
-
-def one_error_line(err: str) -> str:
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert len(lines) == 1, err
-    assert lines[0].startswith("h2g-points: error: ") and "Traceback" not in err, err
-    return lines[0]
 
 
 def run_cli(capsys, argv: list[str]) -> tuple[int, str]:
