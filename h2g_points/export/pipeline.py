@@ -12,7 +12,10 @@ Reads ``WORK/colour/splats.npz`` and ``WORK/grouping/features.npz`` and writes, 
   deepest node of every splat, -1 unassigned), ``xyz`` float32 [N, 3],
   ``exported`` bool [N] (row is in the PLY files), ``clustered`` bool [N], ``curvature``, ``variant``,
   ``level_names``: everything :mod:`h2g_points.export.query` needs;
-* ``config.yaml``: the resolved config.
+* ``config.yaml``: the resolved config;
+* ``manifest.json``: the files of the export, its level count and content id
+  (:mod:`h2g_points.export.manifest`); the whole folder is written beside ``OUT/export`` and swapped
+  in at the end, so that a killed or failed export leaves the previous one whole.
 
 A splat with a non-finite position or colour is dropped from the PLY files alone; a splat with a
 non-finite feature stays in them with label -1 at every level.

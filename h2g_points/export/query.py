@@ -220,8 +220,11 @@ def pixel_query(out: str | os.PathLike, view, pixel, *, top_k: int | None = None
     from h2g_points.splats import Splats
 
     cfg = cfg or Config()
+    from h2g_points.export.manifest import check_export_inputs
+
     ex = load_export(out)
     _, work = OutDir(out).read_binding()
+    check_export_inputs(ex.manifest, WorkDir(work), OutDir(out), features=True)
     splats = Splats.load(WorkDir(work).splats_file)
     if len(splats) != ex.num_splats:
         raise InputError(f"{WorkDir(work).splats_file}: {len(splats)} splats, the export has {ex.num_splats}")
