@@ -153,9 +153,10 @@ def evaluate(
         else:
             check_garfield_scene(sets, work)
         render_fn = default_renderer(work, top_k=cfg.grouping.top_k)
-    from h2g_points.utils.io import check_writable
+    from h2g_points.utils.io import check_writable, remove_stale_tmp
 
     check_writable(out_dir.root)
+    remove_stale_tmp(out_dir.root)  # metrics files of killed runs
     t0 = time.perf_counter()
     if layout == "synthetic":
         metrics = _evaluate_synthetic(out_dir, gt_dir, ec, render_fn, cfg.seed, cfg.scene)
