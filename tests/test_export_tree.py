@@ -25,7 +25,9 @@ def test_weighted_average_linkage_equals_unweighted_on_repeated_points():
     heights = np.sort(plain[:, 2][plain[:, 2] > 1e-12])
     np.testing.assert_allclose(np.sort(weighted[:, 2]), heights, rtol=1e-9)
     # equal weights: scipy itself
-    np.testing.assert_allclose(_weighted_average_linkage(pts, np.ones(9))[:, 2], linkage(pts, "average")[:, 2])
+    np.testing.assert_allclose(
+        _weighted_average_linkage(pts, np.ones(9))[:, 2], linkage(pts, "average")[:, 2]
+    )
 
 
 def test_kmeans_is_deterministic_and_separates_blobs():
@@ -40,7 +42,9 @@ def test_kmeans_is_deterministic_and_separates_blobs():
 
 def _blobs(sizes, centres, spread=0.05, seed=0):
     rng = np.random.default_rng(seed)
-    x = np.concatenate([np.asarray(c) + spread * rng.normal(size=(n, len(c))) for n, c in zip(sizes, centres)])
+    x = np.concatenate(
+        [np.asarray(c) + spread * rng.normal(size=(n, len(c))) for n, c in zip(sizes, centres)]
+    )
     return x.astype(np.float32)
 
 

@@ -56,7 +56,10 @@ def _mean(chain: dict, step: str) -> float:
 
 
 def test_chain_keeps_the_supervision(chain):
-    m = {s: _mean(chain, s) for s in ("2d_tree", "ray_ball", "splat_ball", "tree_node", "level_any", "level_same")}
+    m = {
+        s: _mean(chain, s)
+        for s in ("2d_tree", "ray_ball", "splat_ball", "tree_node", "level_any", "level_same")
+    }
     # measured 2026-12-16 (seed 0): see the comments; thresholds about 0.05 below
     assert m["2d_tree"] > 0.65, m
     assert m["ray_ball"] > 0.70, m
