@@ -7,7 +7,13 @@ import pytest
 
 from h2g_points.config import ExportConfig
 from h2g_points.export.hierarchy import GroupTree
-from h2g_points.export.levels import _together, labels_from_cuts, together_cuts, together_scores
+from h2g_points.export.levels import (
+    _together,
+    labels_from_cuts,
+    path_level,
+    together_cuts,
+    together_scores,
+)
 from h2g_points.export.linkage import _weighted_average_linkage, condense, kmeans, linkage_tree
 from h2g_points.export.propagate import propagate_features, propagate_groups
 
@@ -107,13 +113,21 @@ def _chain_tree():
     return tree
 
 
-def test_together_relation_by_relative_depth():
+def test_together_relation_by_level():
     # one tree: root 4 -> {0, 5}; 5 -> {1, 2}; and leaf 3 a tree of its own
     parents = np.array([4, 5, 5, -1, -1, 4])
-    tog = _together(parents, 4, [0.0, 0.5, 1.0])
+    tog = _together(parents, 4, 3)
     assert tog[0, 0, 1] and tog[0, 1, 2] and not tog[0, 0, 3]  # level 0: same tree
-    assert tog[1, 1, 2] and not tog[1, 0, 1]  # leaves 1, 2 meet at depth 1 of 2: halfway down
-    assert not tog[2, 1, 2] and tog[2, 2, 2]  # the finest level: the same leaf only
+    assert tog[1, 1, 2] and not tog[1, 1, 0]  # leaves 1, 2 meet at depth 1 of 2: the middle level
+    assert not tog[2, 1, 2] and tog[2, 2, 2] and tog[:, 3, 3].all()  # the finest level: the same leaf
+    # a chair: root 3 -> {0, 1, 2} has one level fewer than asked: the root is coarse and middle
+    chair = _together(np.array([3, 3, 3, -1]), 3, 3)
+    assert chair[0, 0, 1] and chair[1, 0, 1] and not chair[2, 0, 1]
+
+
+def test_path_level():
+    assert path_level(0, 1, 3) == 1.0 and path_level(1, 1, 3) == 2.0  # a 2-level tree under 3 levels
+    assert path_level(1, 2, 3) == 1.0 and path_level(2, 4, 3) == 1.0 and path_level(1, 4, 3) == 0.5
 
 
 def test_levels_follow_what_the_views_hold_together():

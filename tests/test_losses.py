@@ -547,12 +547,15 @@ def _level_forest():
 
 def test_level_nodes_follow_relative_depth():
     from h2g_points.train.loss_levels import level_nodes
+    from h2g_points.train.losses import Forest
 
     f = _level_forest()
     nodes = level_nodes(f, torch.arange(4), 3)
     assert nodes[0].tolist() == [6, 6, 6, 3]  # the roots
     assert nodes[1].tolist() == [4, 4, 5, 3]  # halfway down a path of 2 edges
     assert nodes[2].tolist() == [0, 1, 2, 3]  # the leaves
+    chair = level_nodes(Forest.from_parents(torch.tensor([3, 3, 3, -1]), 3), torch.arange(3), 3)
+    assert chair.tolist() == [[3, 3, 3], [3, 3, 3], [0, 1, 2]]  # a 2-level tree: its root twice
 
 
 def test_level_ball_loss_is_zero_for_separated_balls_and_positive_otherwise():

@@ -114,7 +114,7 @@ def test_lifted_features_are_the_weighted_mean_of_the_supervised_rays(trained):
     w_dir = WorkDir(work)
     scene = load_scene(scene_dir, cfg.scene)
     splats = Splats.load(w_dir.splats_file)
-    field = GroupingField.load(work)
+    field = GroupingField.load(work, table=True)
     feats = np.load(w_dir.features_file)
     u = field.u.detach().numpy().astype(np.float64)
     n, k = u.shape[0], cfg.grouping.top_k
@@ -139,6 +139,12 @@ def test_lifted_features_are_the_weighted_mean_of_the_supervised_rays(trained):
     with torch.no_grad():
         ref = field.to_tangent(field.embed(torch.from_numpy(h_lift).float())).numpy()
     np.testing.assert_allclose(feats["lifted"], ref, atol=2e-4)
+    np.testing.assert_allclose(feats["lifted_u"], h_lift, atol=2e-5)
+    # the field the later stages load renders with the lifted vectors; the table stays in the file
+    assert str(feats["field"]) == "lifted"
+    np.testing.assert_allclose(GroupingField.load(work).u.detach().numpy(), feats["lifted_u"])
+    np.testing.assert_allclose(GroupingField.load(work).splat_tangent().numpy(), feats["lifted"], atol=1e-5)
+    np.testing.assert_array_equal(GroupingField.load(work, table=True).u.detach().numpy(), feats["u"])
     np.testing.assert_allclose(feats["lifted"][~seen], feats["tangent"][~seen], atol=1e-6)
     pair_total = np.bincount(feats["pair_splat"], weights=feats["pair_weight"], minlength=n)
     np.testing.assert_allclose(pair_total, weight, rtol=1e-4, atol=1e-5)

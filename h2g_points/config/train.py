@@ -102,6 +102,12 @@ class GroupingConfig:
     """Contributors per ray (the paper's high-weight sample set; 4 and 16 measured no better)."""
     min_alpha: float = 0.5
     """Rays are sampled among labelled pixels whose rendered alpha is at least this."""
+    field: Literal["lifted", "table"] = "lifted"
+    """The field the later stages render (evaluation, query, pictures): 'lifted' (every splat's vector
+    read back from the supervised rays it renders, :mod:`h2g_points.train.lift`; the trained vector
+    where it renders none) or 'table' (the trained per-splat vectors, the paper's field). On the
+    synthetic scenes (oracle, 4 scenes) the lifted field raised 3D Completeness by 0.04-0.06 at
+    every level (docs/METHOD.md)."""
     contributors: Literal["mean", "sample"] = "mean"
     """How a training ray's feature is formed from its top-K splats: 'mean' (the paper's weighted sum
     of the K vectors) or 'sample' (one of the K drawn with probability equal to its weight, so that

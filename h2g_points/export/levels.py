@@ -2,9 +2,10 @@
 
 Each training view's supervision is a forest over its leaves (roots: the coarsest regions of the
 view, leaves: the finest). Two leaves of one view are *together at level k of L* when their lowest
-common ancestor lies at relative depth at least ``t_k = k / (L - 1)`` of their root-to-leaf paths
-(mean of the two paths): level 0 asks for the same tree, level L-1 for the same leaf, a middle level
-for an ancestor at least that far down.
+common ancestor lies at level at least k of their root-to-leaf paths (:func:`path_level`, mean of
+the two paths): relative depth times L - 1 on paths of at least L - 1 edges, and on a shorter path
+(a tree with fewer levels than L) the root takes the coarsest levels it lacks. Level 0 asks for the
+same tree, level L-1 for the same leaf.
 
 Seen through the splats (the (splat, leaf, weight) pairs that
 :func:`h2g_points.train.lift.lift_to_splats` records for every view), every group of the 3D tree
@@ -28,30 +29,45 @@ import numpy as np
 from h2g_points.export.hierarchy import GroupTree
 
 
-def _together(parents: np.ndarray, n_leaves: int, ts: list[float]) -> np.ndarray:
+def path_level(depth: int, length: int, levels: int) -> float:
+    """The level (0 .. levels-1, fractional) of the node at ``depth`` on a root-to-leaf path of
+    ``length`` edges: relative depth times ``levels - 1`` on paths at least that long; a shorter path
+    (a tree with fewer levels than asked for) gives its root the coarsest levels it lacks, so that a
+    chair whose forest is chair -> {seat, back, legs} is one region at the coarse and the middle level
+    and its parts are the fine level (and a region that is its own leaf is one region at every level)."""
+    if levels <= 1:
+        return 0.0
+    if length < levels - 1:
+        return float(depth + (levels - 1 - length))
+    return depth * (levels - 1) / length
+
+
+def _together(parents: np.ndarray, n_leaves: int, levels: int) -> np.ndarray:
     """bool [levels, L, L]: leaves a and b are together at level k when their lowest common ancestor
-    lies at relative depth >= t_k of their root-to-leaf paths (mean of the two), i.e. level 0: the
-    same tree, level L-1 (t = 1): the same leaf."""
+    lies at :func:`path_level` >= k on their root-to-leaf paths (mean of the two): level 0 asks for
+    the same tree, level L-1 for the same leaf."""
     paths = []
     for leaf in range(n_leaves):
         p = [leaf]
         while parents[p[-1]] >= 0:
             p.append(int(parents[p[-1]]))
         paths.append(p[::-1])  # root .. leaf
-    out = np.zeros((len(ts), n_leaves, n_leaves), bool)
+    out = np.zeros((levels, n_leaves, n_leaves), bool)
     for a in range(n_leaves):
         pa = paths[a]
         for b in range(a, n_leaves):
             pb = paths[b]
             if pa[0] != pb[0]:
                 continue
+            if a == b:
+                out[:, a, a] = True
+                continue
             d = 0
             while d + 1 < min(len(pa), len(pb)) and pa[d + 1] == pb[d + 1]:
                 d += 1
-            rel = 1.0 if a == b else 0.5 * (d / max(len(pa) - 1, 1) + d / max(len(pb) - 1, 1))
-            for k, t in enumerate(ts):
-                if rel >= t - 1e-9:
-                    out[k, a, b] = out[k, b, a] = True
+            lvl = 0.5 * (path_level(d, len(pa) - 1, levels) + path_level(d, len(pb) - 1, levels))
+            k = int(np.floor(lvl + 1e-9))
+            out[: k + 1, a, b] = out[: k + 1, b, a] = True
     return out
 
 
@@ -63,7 +79,6 @@ def together_scores(tree: GroupTree, pairs: dict, forests: dict, levels: int) ->
     par = tree.parent
     order = np.argsort(tree.depth)[::-1]
     kids = tree.children
-    ts = [0.0] if levels == 1 else [k / (levels - 1) for k in range(levels)]
     num = np.zeros((m, levels))
     den = np.zeros(m)
     for v, (parents, n_leaves) in forests.items():
@@ -80,7 +95,7 @@ def together_scores(tree: GroupTree, pairs: dict, forests: dict, levels: int) ->
         for n in order:
             if par[n] >= 0:
                 c[par[n]] += c[n]
-        tog = _together(np.asarray(parents), n_leaves, ts).astype(np.float64)  # [K, L, L]
+        tog = _together(np.asarray(parents), n_leaves, levels).astype(np.float64)  # [K, L, L]
         for n in range(m):
             if not kids[n]:
                 continue

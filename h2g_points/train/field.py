@@ -174,10 +174,14 @@ class GroupingField(nn.Module):
             "variant": self.variant,
         }
 
-    def save_features(self, path: str | os.PathLike, lifted=None, **extra: np.ndarray) -> Path:
+    def save_features(
+        self, path: str | os.PathLike, lifted=None, field: str = "lifted", **extra: np.ndarray
+    ) -> Path:
         """``features.npz``: ``tangent`` [N,D], ``u`` [N,d], ``curvature``, ``variant``, head weights;
-        with ``lifted`` (:class:`~h2g_points.train.lift.LiftedFeatures`) also ``lifted`` [N,D] and
-        ``supervised_weight`` [N]; ``extra`` arrays as given (``splats_id``, ``fingerprint``)."""
+        with ``lifted`` (:class:`~h2g_points.train.lift.LiftedFeatures`) also ``lifted`` [N,D],
+        ``lifted_u`` [N,d], ``supervised_weight`` [N], the ``pair_*`` arrays and ``field`` (which
+        vectors :meth:`load` renders with: 'lifted' or 'table', ``grouping.field``); ``extra`` arrays
+        as given (``splats_id``, ``fingerprint``)."""
         from h2g_points.utils.io import atomic_savez
 
         arrays = {
@@ -193,6 +197,8 @@ class GroupingField(nn.Module):
                 arrays[f"head.{k}"] = v.detach().numpy()
         if lifted is not None:
             arrays["lifted"] = lifted.tangent
+            arrays["lifted_u"] = lifted.vectors
+            arrays["field"] = np.str_(field)
             arrays["supervised_weight"] = lifted.weight
             arrays["pair_views"] = np.array(lifted.views, dtype=np.str_)
             arrays["pair_view"] = lifted.pair_view
@@ -203,7 +209,10 @@ class GroupingField(nn.Module):
         return atomic_savez(path, **arrays)
 
     @staticmethod
-    def load_features(path: str | os.PathLike) -> GroupingField:
+    def load_features(path: str | os.PathLike, table: bool = False) -> GroupingField:
+        """The field of a features file: its per-splat vectors are the lifted ones (``lifted_u``) when
+        the file says ``field = 'lifted'`` (``grouping.field``, the default), else the trained table
+        ``u``; ``table=True`` always takes the table."""
         path = Path(path)
         if not path.exists():
             raise InputError(f"{path}: no grouping features; run 'h2g-points train' first")
@@ -215,6 +224,13 @@ class GroupingField(nn.Module):
             if key not in data:
                 raise InputError(f"{path}: not a grouping feature file, missing '{key}'")
         u = torch.from_numpy(data["u"])
+        if not table and str(data.get("field", "table")) == "lifted" and "lifted_u" in data:
+            lifted_u = torch.from_numpy(data["lifted_u"])
+            if lifted_u.shape != u.shape:
+                raise InputError(
+                    f"{path}: 'lifted_u' has shape {list(lifted_u.shape)}, 'u' {list(u.shape)}; train again"
+                )
+            u = lifted_u
         field = GroupingField(
             u.shape[0],
             feature_dim=int(data["feature_dim"]),
@@ -231,7 +247,8 @@ class GroupingField(nn.Module):
         return field
 
     @staticmethod
-    def load(work: str | os.PathLike) -> GroupingField:
+    def load(work: str | os.PathLike, table: bool = False) -> GroupingField:
+        """The work folder's field (:meth:`load_features`)."""
         from h2g_points.layout import WorkDir
 
-        return GroupingField.load_features(WorkDir(work).features_file)
+        return GroupingField.load_features(WorkDir(work).features_file, table=table)

@@ -310,5 +310,5 @@ def train_grouping(
         extra = {"splats_id": np.array(splats.digest())}
         if fingerprint is not None:
             extra["fingerprint"] = np.array(fingerprint.to_json())
-        trainer.field.save_features(work.features_file, lifted=lifted, **extra)
+        trainer.field.save_features(work.features_file, lifted=lifted, field=cfg.grouping.field, **extra)
     return trainer

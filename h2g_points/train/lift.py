@@ -1,4 +1,4 @@
-"""Per-splat features lifted from the rays they render: what the export clusters.
+"""Per-splat features lifted from the rays they render: the field the later stages use.
 
 The grouping losses act on ray features, each a weighted mean of its top-K splats' vectors
 (:mod:`h2g_points.train.field`). A mean can be right while its terms are not: a splat that is the
@@ -18,7 +18,12 @@ LUDVIG, Marrie et al. 2024, applied to the trained field): it needs no training 
 vector over the splats it renders with. Splats with ``W_i = 0`` (never a top-K contributor of a
 supervised ray: hidden surfaces, floaters outside every labelled pixel) keep their own vector and are
 marked by their weight; the export does not cluster them (:mod:`h2g_points.export.propagate`).
-``docs/METHOD.md`` has the measurements that made this the default (``export.features``).
+
+The lifted vectors ``h_i`` are saved as ``lifted_u``; with ``grouping.field: lifted`` (the default)
+:meth:`~h2g_points.train.field.GroupingField.load` renders with them, so the evaluation, the
+queries and the pictures see the same field whose per-splat features the export clusters.
+``docs/METHOD.md`` has the measurements that made both defaults (``grouping.field``,
+``export.features``).
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ import torch.nn.functional as F
 @dataclass
 class LiftedFeatures:
     tangent: np.ndarray  # float32 [N, D]: z_i (the table's own feature where weight == 0)
+    vectors: np.ndarray  # float32 [N, d]: h_i, the lifted per-splat vectors (the table's where weight == 0)
     weight: np.ndarray  # float32 [N]: W_i, in rays
     # the supervision seen through the splats: for every training view and every (splat, 2D leaf)
     # pair, the summed normalised top-K weight of the view's supervised rays of that leaf on that
@@ -91,6 +97,7 @@ def lift_to_splats(field, splats, scene, work, cfg, chunk: int = 1 << 16) -> Lif
     cat = [np.concatenate(x) if x else np.zeros(0) for x in zip(*pairs)] if pairs else [np.zeros(0)] * 3
     return LiftedFeatures(
         tangent=tangent.numpy().astype(np.float32),
+        vectors=h_lift.numpy().astype(np.float32),
         weight=weight.numpy().astype(np.float32),
         views=stems,
         pair_view=np.concatenate([np.full(len(p[0]), i, np.int32) for i, p in enumerate(pairs)])

@@ -8,9 +8,8 @@ centres lie farther than ``4 r``; for a hierarchy this must hold at every level 
 shrink with depth. This term asks for exactly that, per batch (the rays of one image), on the
 levels of the image's forest:
 
-* a ray's node at level ``l`` of ``L`` is the node at relative depth ``t_l = l / (L - 1)`` of its
-  leaf's root-to-leaf path, rounded towards the leaf (level 0: its root, level L-1: its leaf), as
-  the export's level rule reads the forests;
+* a ray's node at level ``l`` of ``L`` is its leaf's ancestor at that level, as the export's level
+  rule reads the forests (:func:`level_nodes`; level 0: its root, level L-1: its leaf);
 * centres ``c_n``: the mean tangent feature of the batch's rays of node ``n``;
 * pull: ``ReLU(|z_r - c_{n_l(r)}| - radius_l)^2`` for every ray and level;
 * push: ``ReLU(separation_l - |c_n - c_m|)^2`` for every pair of distinct level-l nodes that share
@@ -34,15 +33,20 @@ _EPS = 1e-12  # inside square roots: finite gradients where a distance is 0
 
 
 def level_nodes(forest: Forest, leaves: Tensor, levels: int) -> Tensor:
-    """int64 [levels, len(leaves)]: each leaf's node at relative depth l / (levels - 1) of its path,
-    rounded down the path (``ceil``): two leaves share their level-l node only where their lowest
-    common ancestor lies at least that far down, as the export's level rule reads the forests."""
-    depth = forest.depths[leaves]  # [M]
+    """int64 [levels, len(leaves)]: each leaf's node at level l of its path, as the export's level rule
+    reads the forests (:func:`h2g_points.export.levels.path_level`): on a path of ``p >= levels - 1``
+    edges the node ``ceil(l p / (levels - 1))`` edges below the root, on a shorter one the root for the
+    coarsest levels it lacks and then one node down per level."""
+    depth = forest.depths[leaves]  # [M] path lengths
     out = []
     for lvl in range(levels):
-        t = 0.0 if levels == 1 else lvl / (levels - 1)
-        d = torch.ceil(depth.double() * t - 1e-9).long().clamp(0)
-        out.append(forest.ancestors[leaves, torch.minimum(d, depth)])
+        if levels == 1:
+            d = torch.zeros_like(depth)
+        else:
+            long_path = torch.ceil(depth.double() * lvl / (levels - 1) - 1e-9).long()
+            short_path = (depth - (levels - 1) + lvl).clamp(min=0)
+            d = torch.where(depth >= levels - 1, long_path, short_path)
+        out.append(forest.ancestors[leaves, torch.minimum(d.clamp(min=0), depth)])
     return torch.stack(out)
 
 
