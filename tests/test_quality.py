@@ -56,27 +56,28 @@ def _mean(chain: dict, step: str) -> float:
 
 
 def test_chain_keeps_the_supervision(chain):
-    m = {
-        s: _mean(chain, s)
-        for s in ("2d_tree", "ray_ball", "splat_ball", "tree_node", "level_any", "level_same")
-    }
-    # measured 2026-12-16 (seed 0): see the comments; thresholds about 0.05 below
-    assert m["2d_tree"] > 0.65, m
-    assert m["ray_ball"] > 0.70, m
-    assert m["splat_ball"] > 0.70, m  # the lifted features (the table alone: far lower)
-    assert m["tree_node"] > 0.70, m
-    assert m["level_any"] > 0.68, m
-    assert m["level_same"] > 0.62, m
-    assert m["splat_ball"] > 1.2 * _mean(chain, "table_ball"), m
+    steps = ("2d_tree", "ray_ball", "splat_ball", "tree_node", "level_any", "level_same")
+    m = {s: _mean(chain, s) for s in steps}
+    # measured 2026-12-16 (this scene, seed 0, one thread): 2d_tree 0.660, ray_ball 0.833,
+    # splat_ball 0.819, tree_node 0.781, level_any 0.747, level_same 0.690, table_ball 0.283
+    assert m["2d_tree"] > 0.62, m
+    assert m["ray_ball"] > 0.78, m
+    assert m["splat_ball"] > 0.77, m  # the lifted features
+    assert m["tree_node"] > 0.73, m
+    assert m["level_any"] > 0.70, m
+    assert m["level_same"] > 0.64, m
+    # the trained per-splat vectors alone keep far less: the reason for lifting
+    assert m["splat_ball"] > 2.0 * _mean(chain, "table_ball"), m
 
 
 def test_named_levels_count_like_the_scene(chain):
+    # measured: 7, 16, 20 groups against the ground truth's 5, 8, 17
     gt = list(chain["gt_groups"].values())
     got = chain["exported_groups"]
     for k, (g, e) in enumerate(zip(gt, got)):
-        assert g / 2.0 <= e <= 2.0 * g, (k, gt, got)
+        assert g / 1.5 <= e <= 2.5 * g, (k, gt, got)
 
 
 def test_unsupervised_splats_are_few_and_marked(chain):
-    cov = chain["coverage"]
+    cov = chain["coverage"]  # measured: 2366 of 10640 splats never a contributor of a supervised ray
     assert cov["no_weight"] < 0.3 * cov["splats"], cov
