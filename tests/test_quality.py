@@ -79,5 +79,14 @@ def test_named_levels_count_like_the_scene(chain):
 
 
 def test_unsupervised_splats_are_few_and_marked(chain):
+    from pathlib import Path
+
+    from h2g_points.export.ply import read_points_ply
+
     cov = chain["coverage"]  # measured: 2366 of 10640 splats never a contributor of a supervised ray
     assert cov["no_weight"] < 0.3 * cov["splats"], cov
+    v = read_points_ply(Path(chain["out"]) / "export" / "points_levels.ply")
+    prop = v["propagated"] == 1
+    assert prop.any() and (v["supervised_weight"][prop] < 1.0).all()  # export.min_weight
+    assert (v["supervised_weight"][~prop & (v["level_0"] >= 0)] >= 1.0).all()
+    assert (v["level_0"][prop] >= 0).mean() > 0.9  # propagated, not left at -1
