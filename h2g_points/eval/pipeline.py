@@ -75,7 +75,18 @@ def _render(render_fn: RenderFn, cam) -> np.ndarray:
     return t
 
 
-def _candidates(tangent: np.ndarray, ec, seed: int) -> list[np.ndarray]:
+def _workers(cfg) -> int:
+    """Threads for the group-recall candidates: ``num_threads``, or every core this process may use."""
+    n = int(getattr(cfg, "num_threads", 0) or 0)
+    if n > 0:
+        return n
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _candidates(tangent: np.ndarray, ec, seed: int, workers: int = 1) -> list[np.ndarray]:
     return view_candidates(
         tangent,
         ec.eps_schedule,
@@ -83,12 +94,13 @@ def _candidates(tangent: np.ndarray, ec, seed: int) -> list[np.ndarray]:
         max_nodes=ec.max_candidates,
         max_points=ec.max_cluster_points,
         seed=seed,
+        workers=workers,
     )
 
 
-def _recall(tangent: np.ndarray, gt_masks: list[np.ndarray], ec, seed: int) -> RecallResult:
+def _recall(tangent: np.ndarray, gt_masks: list[np.ndarray], ec, seed: int, workers: int = 1) -> RecallResult:
     groups = [m for m in gt_masks if int(np.count_nonzero(m)) >= ec.min_gt_pixels]
-    cands = _candidates(tangent, ec, seed)
+    cands = _candidates(tangent, ec, seed, workers)
     return group_recall(
         cands,
         groups,
@@ -146,10 +158,11 @@ def evaluate(
         _, work = out_dir.read_binding()
         render_fn = default_renderer(work, top_k=cfg.grouping.top_k)
     t0 = time.perf_counter()
+    workers = _workers(cfg)
     if layout == "synthetic":
-        metrics = _evaluate_synthetic(out_dir, gt_dir, ec, render_fn, cfg.seed, cfg.scene)
+        metrics = _evaluate_synthetic(out_dir, gt_dir, ec, render_fn, cfg.seed, cfg.scene, workers)
     else:
-        metrics = _evaluate_garfield(gt_dir, ec, render_fn, transform)
+        metrics = _evaluate_garfield(gt_dir, ec, render_fn, transform, workers)
     metrics = {
         "out": str(out_dir.root.resolve()),
         "gt": str(gt_dir.resolve()),
@@ -163,7 +176,7 @@ def evaluate(
     return metrics
 
 
-def _evaluate_garfield(gt_dir: Path, ec, render_fn: RenderFn, transform) -> dict:
+def _evaluate_garfield(gt_dir: Path, ec, render_fn: RenderFn, transform, workers: int = 1) -> dict:
     from h2g_points.eval.garfield import read_query_sets, read_transform
 
     t = None
@@ -186,7 +199,11 @@ def _evaluate_garfield(gt_dir: Path, ec, render_fn: RenderFn, transform) -> dict
             tangent = _render(render_fn, cam)
             maps.append(affinity_map(tangent, qs.clicks[vi]))
             if qs.all_masks[vi] and (ec.max_recall_views <= 0 or len(recalls) < ec.max_recall_views):
-                recalls.append(_recall(tangent, qs.all_masks[vi], ec, seed=ec.base_seed + 1000 * qi + vi))
+                recalls.append(
+                    _recall(
+                        tangent, qs.all_masks[vi], ec, seed=ec.base_seed + 1000 * qi + vi, workers=workers
+                    )
+                )
             del tangent
             bar.update(1)
         res = completeness(maps, qs.masks, thresholds)
@@ -202,7 +219,9 @@ def _evaluate_garfield(gt_dir: Path, ec, render_fn: RenderFn, transform) -> dict
     }
 
 
-def _evaluate_synthetic(out_dir: OutDir, gt_dir: Path, ec, render_fn: RenderFn, seed: int, scene_cfg) -> dict:
+def _evaluate_synthetic(
+    out_dir: OutDir, gt_dir: Path, ec, render_fn: RenderFn, seed: int, scene_cfg, workers: int = 1
+) -> dict:
     import dataclasses
 
     from h2g_points.eval.points import point_metrics, read_point_labels, read_points_levels
@@ -274,7 +293,7 @@ def _evaluate_synthetic(out_dir: OutDir, gt_dir: Path, ec, render_fn: RenderFn, 
         if vi in recall_views:
             groups = [m for _, _, m in view_groups(labels_of(vi), ec.min_gt_pixels)]
             if groups:
-                recalls.append(_recall(tangent, groups, ec, seed=ec.base_seed + vi))
+                recalls.append(_recall(tangent, groups, ec, seed=ec.base_seed + vi, workers=workers))
         del tangent
     results, per_query = [], []
     for qi, q in enumerate(queries):

@@ -50,53 +50,69 @@ class _Leaf:
     def __init__(self, idx: np.ndarray, sample: np.ndarray):
         self.idx = idx  # int64 [n] indices into the points
         self.sample = sample  # int64 [s] positions into idx
-        self.tree = None  # cached single-linkage tree of the sample
-        self.done = False  # too small to split again
+        self.tree = None  # cached HDBSCAN tree of the sample (a ClusterTree, or the reference's tuple)
+        self.done = False  # too small to split again, or its tree never splits
 
 
-def _hdbscan_labels(x, leaf: _Leaf, eps: float, min_cluster_size: int, min_samples: int):
+def _algorithm(n: int) -> str:
+    return "generic" if n <= 8000 else "best"
+
+
+def _fit_leaf(x, leaf: _Leaf, min_cluster_size: int, min_samples: int, workspace=None) -> None:
+    """Build the leaf's HDBSCAN tree (``x``: its sample [S, D], or a function returning it)."""
+    from h2g_points.utils.hdbscan_tree import fit_tree
+
+    if callable(x):
+        x = x()
+    leaf.tree = fit_tree(
+        x, min_cluster_size, min_samples, algorithm=_algorithm(x.shape[0]), workspace=workspace
+    )
+
+
+def _hdbscan_labels(x, leaf: _Leaf, eps: float, min_cluster_size: int, min_samples: int, workspace=None):
     """HDBSCAN labels of the leaf's sample ``x`` at ``eps`` (-1 noise), re-using the leaf's tree.
     ``x`` is the sample [S, D] or a function returning it (called only when a tree must be built).
 
     The condensed tree and its stabilities depend on min_cluster_size only, so they are computed once
-    per leaf; each epsilon then only runs the cluster selection (``get_clusters``), as
-    ``HDBSCAN.fit`` does after building the same tree.
+    per leaf (:func:`h2g_points.utils.hdbscan_tree.fit_tree`); each epsilon then only runs the
+    cluster selection, as ``HDBSCAN.fit`` does after building the same tree.
     """
+    from h2g_points.utils.hdbscan_tree import select
+
+    if leaf.tree is None:
+        _fit_leaf(x, leaf, min_cluster_size, min_samples, workspace)
+    return select(leaf.tree, eps, "eom", False)
+
+
+def _hdbscan_labels_reference(x, leaf: _Leaf, eps: float, min_cluster_size: int, min_samples: int):
+    """The first implementation of :func:`_hdbscan_labels` (an ``hdbscan.HDBSCAN`` fit per leaf, then
+    ``get_clusters`` on its cached tree), kept as the reference that the fast path is tested and
+    timed against (``recursive_hdbscan(..., method="reference")``)."""
     import hdbscan
+    from hdbscan._hdbscan_tree import compute_stability, condense_tree, get_clusters
 
     if leaf.tree is not None:
-        try:
-            from hdbscan._hdbscan_tree import get_clusters
-
-            condensed, stability = leaf.tree
-            return get_clusters(
-                condensed,
-                dict(stability),  # get_clusters rewrites the stabilities of an 'eom' selection
-                cluster_selection_method="eom",
-                allow_single_cluster=False,
-                cluster_selection_epsilon=float(eps),
-            )[0]
-        except (ImportError, TypeError):  # pragma: no cover - another hdbscan version: refit
-            leaf.tree = None
+        condensed, stability = leaf.tree
+        return get_clusters(
+            condensed,
+            dict(stability),
+            cluster_selection_method="eom",
+            allow_single_cluster=False,
+            cluster_selection_epsilon=float(eps),
+        )[0]
     if callable(x):
         x = x()
-    algorithm = "generic" if x.shape[0] <= 8000 else "best"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # hdbscan/sklearn version chatter
         model = hdbscan.HDBSCAN(
             min_cluster_size=min_cluster_size,
             min_samples=min_samples,
             cluster_selection_epsilon=float(eps),
-            algorithm=algorithm,
+            algorithm=_algorithm(x.shape[0]),
             core_dist_n_jobs=1,
         ).fit(x)
-    try:
-        from hdbscan._hdbscan_tree import compute_stability, condense_tree
-
-        condensed = condense_tree(model._single_linkage_tree, min_cluster_size)
-        leaf.tree = (condensed, compute_stability(condensed))
-    except (ImportError, AttributeError, TypeError):  # pragma: no cover - another hdbscan version
-        leaf.tree = None
+    condensed = condense_tree(model._single_linkage_tree, min_cluster_size)
+    leaf.tree = (condensed, compute_stability(condensed))
     return model.labels_
 
 
@@ -114,6 +130,52 @@ def _nearest_centroid(
     return out
 
 
+class _Fitter:
+    """Builds the trees of several leaves at once on ``workers`` threads (BLAS and most numpy passes
+    release the GIL); one reusable n x n workspace per thread."""
+
+    def __init__(self, workers: int):
+        import threading
+
+        from h2g_points.utils.hdbscan_tree import Workspace
+
+        self.workers = max(1, int(workers))
+        self._local = threading.local()
+        self._workspace_type = Workspace
+        self._pool = None
+        if self.workers > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="h2g-hdbscan")
+
+    def workspace(self):
+        ws = getattr(self._local, "ws", None)
+        if ws is None:
+            ws = self._local.ws = self._workspace_type()
+        return ws
+
+    def fit_all(self, jobs) -> None:
+        """jobs: (features function, leaf, min_cluster_size, min_samples) without a tree yet."""
+
+        def run(job):
+            fx, leaf, mcs, ms = job
+            _fit_leaf(fx, leaf, mcs, ms, self.workspace())
+
+        if self._pool is None or len(jobs) < 2:
+            for job in jobs:
+                run(job)
+            return
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(1, user_api="blas"):  # the threads share the cores, not BLAS's pool
+            for _ in self._pool.map(run, jobs):
+                pass
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+
+
 def recursive_hdbscan(
     features: np.ndarray,
     eps_schedule: Sequence[float],
@@ -124,13 +186,21 @@ def recursive_hdbscan(
     max_points: int = 3000,
     seed: int = 0,
     progress_desc: str | None = None,
+    workers: int = 1,
+    method: str = "fast",
 ) -> list[np.ndarray]:
     """Candidate groups of points (pixels) from recursive HDBSCAN in feature space.
 
     features: [N, D] (e.g. a rendered view's tangent map reshaped to [H*W, D]).
     Returns the candidates as sorted int64 index arrays into the N points, in creation order
     (coarse to fine). See the module docstring for the procedure.
+
+    workers: threads that build the HDBSCAN trees of the leaves of one epsilon at once (the result does
+    not depend on it). method: ``"fast"`` (:mod:`h2g_points.utils.hdbscan_tree`) or ``"reference"``
+    (an ``hdbscan.HDBSCAN`` fit per leaf, one thread); both give the same candidates.
     """
+    if method not in ("fast", "reference"):
+        raise InputError(f"recursive_hdbscan: method expected 'fast' or 'reference', got {method!r}")
     x_all = np.asarray(features)
     if not np.issubdtype(x_all.dtype, np.floating):
         x_all = x_all.astype(np.float32)
@@ -143,58 +213,82 @@ def recursive_hdbscan(
         raise InputError(f"config key 'eval.min_size': expected >= 2, got {min_size}")
     min_samples = min_size if min_samples is None else int(min_samples)
     rng = np.random.default_rng(seed)
+    fast = method == "fast"
+    fitter = _Fitter(workers if fast else 1)
 
     def make_leaf(idx: np.ndarray) -> _Leaf:
         n = idx.size
         sample = np.sort(rng.choice(n, max_points, replace=False)) if n > max_points else np.arange(n)
         return _Leaf(idx, sample)
 
+    def sample_features(leaf: _Leaf) -> np.ndarray:
+        return x_all[leaf.idx[leaf.sample]].astype(np.float64)
+
+    def splittable(leaf: _Leaf) -> bool:
+        return not leaf.done and leaf.idx.size >= 2 * min_size and leaf.sample.size > min_samples
+
     leaves = [make_leaf(np.arange(x_all.shape[0], dtype=np.int64))]
     candidates: list[np.ndarray] = []
     from h2g_points.utils.progress import progress
 
     bar = progress(list(eps_schedule), desc=progress_desc or "group candidates", leave=False)
-    for eps in bar:
-        next_leaves: list[_Leaf] = []
-        for leaf in leaves:
-            if len(candidates) >= max_nodes or leaf.done or leaf.idx.size < 2 * min_size:
-                leaf.done = True
-                next_leaves.append(leaf)
-                continue
-            if leaf.sample.size <= min_samples:
-                leaf.done = True
-                next_leaves.append(leaf)
-                continue
-
-            def sample_features(leaf=leaf):
-                return x_all[leaf.idx[leaf.sample]].astype(np.float64)
-
-            labels = _hdbscan_labels(sample_features, leaf, eps, min_size, min_samples)
-            ids = np.unique(labels[labels >= 0])
-            if ids.size < 2:
-                next_leaves.append(leaf)
-                continue
-            xs = sample_features()
-            centroids = np.stack([xs[labels == k].mean(axis=0) for k in ids])
-            # every pixel of the leaf gets the nearest centroid; clustered sample points keep their label
-            full = _nearest_centroid(x_all, leaf.idx, centroids)
-            lab_pos = np.searchsorted(ids, labels[labels >= 0])
-            full[leaf.sample[labels >= 0]] = lab_pos
-            counts = np.bincount(full, minlength=ids.size)
-            kept = np.flatnonzero(counts >= min_size)
-            if kept.size < 2:
-                next_leaves.append(leaf)
-                continue
-            for k in kept:
-                idx = leaf.idx[full == k]
-                candidates.append(idx)
-                next_leaves.append(make_leaf(idx))
-                if len(candidates) >= max_nodes:
-                    break
-        leaves = next_leaves
-        if len(candidates) >= max_nodes:
-            break
-    bar.close()
+    try:
+        for eps in bar:
+            if fast:  # the trees this epsilon needs, built together (the order of the leaves is kept)
+                fitter.fit_all(
+                    [
+                        (lambda leaf=leaf: sample_features(leaf), leaf, min_size, min_samples)
+                        for leaf in leaves
+                        if leaf.tree is None and splittable(leaf)
+                    ]
+                    if len(candidates) < max_nodes
+                    else []
+                )
+            next_leaves: list[_Leaf] = []
+            for leaf in leaves:
+                if len(candidates) >= max_nodes or not splittable(leaf):
+                    leaf.done = True
+                    next_leaves.append(leaf)
+                    continue
+                if fast:
+                    if leaf.tree is None:  # fit_all built the others
+                        _fit_leaf(sample_features(leaf), leaf, min_size, min_samples, fitter.workspace())
+                    if not leaf.tree.splits:  # all noise at every epsilon: it stays a leaf
+                        leaf.done = True
+                        next_leaves.append(leaf)
+                        continue
+                    labels = _hdbscan_labels(None, leaf, eps, min_size, min_samples)
+                else:
+                    labels = _hdbscan_labels_reference(
+                        lambda leaf=leaf: sample_features(leaf), leaf, eps, min_size, min_samples
+                    )
+                ids = np.unique(labels[labels >= 0])
+                if ids.size < 2:
+                    next_leaves.append(leaf)
+                    continue
+                xs = sample_features(leaf)
+                centroids = np.stack([xs[labels == k].mean(axis=0) for k in ids])
+                # every pixel of the leaf gets the nearest centroid; clustered sample points keep their label
+                full = _nearest_centroid(x_all, leaf.idx, centroids)
+                lab_pos = np.searchsorted(ids, labels[labels >= 0])
+                full[leaf.sample[labels >= 0]] = lab_pos
+                counts = np.bincount(full, minlength=ids.size)
+                kept = np.flatnonzero(counts >= min_size)
+                if kept.size < 2:
+                    next_leaves.append(leaf)
+                    continue
+                for k in kept:
+                    idx = leaf.idx[full == k]
+                    candidates.append(idx)
+                    next_leaves.append(make_leaf(idx))
+                    if len(candidates) >= max_nodes:
+                        break
+            leaves = next_leaves
+            if len(candidates) >= max_nodes:
+                break
+    finally:
+        bar.close()
+        fitter.close()
     return candidates[:max_nodes]
 
 

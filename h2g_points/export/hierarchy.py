@@ -168,19 +168,10 @@ class _NodeClustering:
 
 def _fit_tree(x: np.ndarray, cfg: ExportConfig):
     """HDBSCAN's condensed tree and cluster stabilities of ``x`` [S, d] (independent of epsilon)."""
-    import hdbscan
-    from hdbscan._hdbscan_tree import compute_stability, condense_tree
+    from h2g_points.utils.hdbscan_tree import fit_tree
 
-    clusterer = hdbscan.HDBSCAN(
-        min_cluster_size=cfg.min_cluster_size,
-        min_samples=cfg.min_samples,
-        cluster_selection_method=cfg.cluster_selection_method,
-        allow_single_cluster=cfg.allow_single_cluster,
-        core_dist_n_jobs=1,
-    )
-    clusterer.fit(x)
-    condensed = condense_tree(clusterer._single_linkage_tree, cfg.min_cluster_size)
-    return condensed, compute_stability(condensed)
+    tree = fit_tree(x, cfg.min_cluster_size, cfg.min_samples, algorithm="best")
+    return tree.condensed, tree.stability
 
 
 def _select(condensed, stability: dict, eps: float, cfg: ExportConfig) -> np.ndarray:
@@ -188,19 +179,10 @@ def _select(condensed, stability: dict, eps: float, cfg: ExportConfig) -> np.nda
 
     Same as ``hdbscan.HDBSCAN(cluster_selection_epsilon=eps, ...).fit(x).labels_``.
     """
-    from hdbscan._hdbscan_tree import get_clusters
+    from h2g_points.utils.hdbscan_tree import ClusterTree, select
 
-    labels, _, _ = get_clusters(
-        condensed,
-        dict(stability),  # get_clusters overwrites stabilities in place
-        cfg.cluster_selection_method,
-        cfg.allow_single_cluster,
-        False,
-        float(eps),
-        0,
-        float("inf"),
-    )
-    return np.asarray(labels)
+    tree = ClusterTree(condensed, stability)
+    return select(tree, eps, cfg.cluster_selection_method, cfg.allow_single_cluster)
 
 
 def _reduce(x: np.ndarray, idx: np.ndarray, sample: np.ndarray, dim: int, chunk: int = 65536) -> np.ndarray:

@@ -1,0 +1,164 @@
+"""HDBSCAN's cluster hierarchy, built once and re-selected at any cluster-selection epsilon.
+
+HDBSCAN (``hdbscan.HDBSCAN``) builds a single-linkage tree of the mutual-reachability distances,
+condenses it (``min_cluster_size``) and computes cluster stabilities; none of this depends on
+``cluster_selection_epsilon``, which only changes which clusters of the condensed tree are selected.
+The export's hierarchy and the evaluation's group-recall candidates both sweep epsilon over the same
+points, so they build the tree once (:func:`fit_tree`) and select from it per epsilon
+(:func:`select`); the labels equal those of a fresh ``HDBSCAN(cluster_selection_epsilon=eps).fit``.
+
+``algorithm="generic"`` is hdbscan's dense path (the full distance matrix; what hdbscan runs for
+``algorithm="generic"``). :func:`generic_single_linkage` computes the same single-linkage tree,
+bit for bit, with fewer passes over the n x n matrix: the same BLAS product and the same arithmetic
+as sklearn's ``euclidean_distances``, core distances by a row-wise partition of the transposed
+formula (cache-sized blocks instead of a column-strided partition), the mutual-reachability matrix
+in one blocked pass into a reused buffer (no page faults per fit), then hdbscan's own Prim's
+(``mst_linkage_core``), sort and ``label``, so that ties are broken as hdbscan breaks them.
+Any other algorithm (``"best"``, ``"prims_kdtree"``, ...) runs ``hdbscan.HDBSCAN`` itself.
+
+    tree = fit_tree(x, min_cluster_size=30, algorithm="generic")   # x: [S, D] float64
+    labels = select(tree, eps=0.1)                                  # int [S], -1 = noise
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class ClusterTree:
+    """HDBSCAN's condensed tree of S points and its cluster stabilities (independent of epsilon)."""
+
+    condensed: np.ndarray
+    """hdbscan's condensed tree (structured array: parent, child, lambda_val, child_size)."""
+    stability: dict
+
+    @property
+    def splits(self) -> bool:
+        """False when no cluster of at least min_cluster_size points ever splits off (all noise)."""
+        return bool((self.condensed["child_size"] > 1).any())
+
+
+class Workspace:
+    """A reusable n x n float64 buffer, so that repeated fits do not page-fault a fresh matrix each
+    time. One per thread."""
+
+    def __init__(self) -> None:
+        self._buf = np.empty(0, np.float64)
+
+    def matrix(self, n: int) -> np.ndarray:
+        if self._buf.size < n * n:
+            self._buf = np.empty(n * n, np.float64)
+        return self._buf[: n * n].reshape(n, n)
+
+
+def _block_rows(n: int) -> int:
+    return max(8, (1 << 16) // max(1, n))  # ~512 KiB of float64 per block
+
+
+def generic_single_linkage(x: np.ndarray, min_samples: int, workspace: Workspace | None = None) -> np.ndarray:
+    """hdbscan's single-linkage tree of ``x`` [S, D] for ``algorithm="generic"``, bit for bit.
+
+    Returns float64 [S - 1, 4] (left, right, distance, size), as ``HDBSCAN(...)._single_linkage_tree``.
+    """
+    from hdbscan._hdbscan_linkage import label, mst_linkage_core
+
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    n = x.shape[0]
+    if n < 2:
+        raise ValueError(f"generic_single_linkage: expected at least 2 points, got {n}")
+    k = max(1, min(n - 1, int(min_samples)))  # hdbscan.hdbscan() and mutual_reachability() clamp so
+    g = (workspace or Workspace()).matrix(n)
+    np.matmul(x, x.T, out=g)  # the product sklearn's euclidean_distances takes (symmetric: syrk)
+    sq = np.einsum("ij,ij->i", x, x)  # sklearn's row_norms(squared=True)
+    # sklearn: d2[i, j] = ((-2 g[i, j]) + sq[i]) + sq[j], clipped at 0, diagonal 0, then sqrt.
+    # Column j of it is row j of ((-2 g) + sq[None, :]) + sq[:, None] (g is symmetric); its k-th
+    # smallest (diagonal as -inf, i.e. 0 after clipping) is the squared core distance: clipping and
+    # sqrt are monotone, so they commute with the order statistic.
+    step = _block_rows(n)
+    core2 = np.empty(n)
+    tmp = np.empty((min(step, n), n))
+    for r0 in range(0, n, step):
+        r1 = min(n, r0 + step)
+        t = tmp[: r1 - r0]
+        np.multiply(g[r0:r1], -2.0, out=t)
+        t += sq[None, :]
+        t += sq[r0:r1, None]
+        t[np.arange(r1 - r0), np.arange(r0, r1)] = -np.inf
+        core2[r0:r1] = np.partition(t, k, axis=1)[:, k]
+    np.maximum(core2, 0.0, out=core2)
+    core = np.sqrt(core2)
+    # mutual reachability max(d[i, j], core[i], core[j]) = sqrt(max(d2[i, j], core2[i], core2[j]))
+    # (sqrt is monotone, so it commutes with max), in place of g, row block by row block
+    for r0 in range(0, n, step):
+        r1 = min(n, r0 + step)
+        b = g[r0:r1]
+        b *= -2.0
+        b += sq[r0:r1, None]
+        b += sq[None, :]
+        np.maximum(b, core2[None, :], out=b)
+        np.maximum(b, core2[r0:r1, None], out=b)
+        np.sqrt(b, out=b)
+        b[np.arange(r1 - r0), np.arange(r0, r1)] = core[r0:r1]  # hdbscan: max(0, core, core)
+    mst = mst_linkage_core(g)
+    mst = mst[np.argsort(mst.T[2]), :]  # as hdbscan's _hdbscan_generic sorts (same kind, same ties)
+    return label(mst)
+
+
+def fit_tree(
+    x: np.ndarray,
+    min_cluster_size: int,
+    min_samples: int | None = None,
+    *,
+    algorithm: str = "best",
+    workspace: Workspace | None = None,
+) -> ClusterTree:
+    """HDBSCAN's condensed tree and stabilities of ``x`` [S, D] (independent of epsilon).
+
+    ``algorithm`` as ``hdbscan.HDBSCAN``'s; ``"generic"`` runs :func:`generic_single_linkage`.
+    """
+    from hdbscan._hdbscan_tree import compute_stability, condense_tree
+
+    min_samples = min_cluster_size if min_samples is None else int(min_samples)
+    if algorithm == "generic":
+        slt = generic_single_linkage(x, min_samples, workspace)
+    else:
+        import hdbscan
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # hdbscan/sklearn version chatter
+            model = hdbscan.HDBSCAN(
+                min_cluster_size=min_cluster_size,
+                min_samples=min_samples,
+                algorithm=algorithm,
+                core_dist_n_jobs=1,
+            ).fit(x)
+        slt = model._single_linkage_tree
+    condensed = condense_tree(slt, int(min_cluster_size))
+    return ClusterTree(condensed, compute_stability(condensed))
+
+
+def select(
+    tree: ClusterTree, eps: float, method: str = "eom", allow_single_cluster: bool = False
+) -> np.ndarray:
+    """Flat HDBSCAN labels (int [S], -1 noise) of a fitted tree at cluster-selection epsilon ``eps``.
+
+    Same as ``hdbscan.HDBSCAN(cluster_selection_epsilon=eps, cluster_selection_method=method,
+    allow_single_cluster=...).fit(x).labels_``.
+    """
+    from hdbscan._hdbscan_tree import get_clusters
+
+    labels, _, _ = get_clusters(
+        tree.condensed,
+        dict(tree.stability),  # get_clusters overwrites stabilities in place
+        method,
+        bool(allow_single_cluster),
+        False,
+        float(eps),
+        0,
+        float("inf"),
+    )
+    return np.asarray(labels)

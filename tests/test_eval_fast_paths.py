@@ -1,0 +1,136 @@
+"""The evaluation's fast paths give the same numbers as their references.
+
+- :func:`h2g_points.utils.hdbscan_tree.generic_single_linkage` against ``hdbscan.HDBSCAN(algorithm=
+  "generic")``'s single-linkage tree, bit for bit (ties and duplicate points included);
+- ``fit_tree`` + ``select`` against fresh ``HDBSCAN(cluster_selection_epsilon=eps)`` fits;
+- group-recall candidates (``recursive_hdbscan``) of the fast path, on one thread and on several,
+  against the first implementation (``method="reference"``), and so the recall metrics;
+- the 3D Completeness sweep (one sort per map) against a loop over the thresholds.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from h2g_points.errors import InputError
+from h2g_points.eval.completeness import completeness, iou_curve, threshold_grid
+from h2g_points.eval.recall import group_recall, recursive_hdbscan
+from h2g_points.export.config import EPS_SCHEDULE
+from h2g_points.utils.hdbscan_tree import ClusterTree, Workspace, fit_tree, generic_single_linkage, select
+
+
+def _hdbscan_fit(x, min_cluster_size, min_samples, **kw):
+    import hdbscan
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return hdbscan.HDBSCAN(
+            min_cluster_size=min_cluster_size, min_samples=min_samples, core_dist_n_jobs=1, **kw
+        ).fit(x)
+
+
+def _points(kind: str, n: int, d: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    if kind == "gauss":
+        return rng.normal(size=(n, d))
+    if kind == "ties":  # a coarse grid: many exactly equal distances and core distances
+        return np.round(rng.normal(size=(n, d)) * 2.0) / 2.0
+    if kind == "duplicates":  # repeated points: zero distances, zero core distances
+        return rng.normal(size=(n, d))[rng.integers(0, max(1, n // 6), n)]
+    # float32 features in float64, as the rendered tangent maps are: tight clusters
+    centres = rng.integers(0, 4, size=(n, 1)).astype(np.float64)
+    return (centres + 0.01 * rng.normal(size=(n, d))).astype(np.float32).astype(np.float64)
+
+
+@pytest.mark.parametrize("kind", ["gauss", "ties", "duplicates", "clusters"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_generic_single_linkage_equals_hdbscan_bit_for_bit(kind, seed):
+    rng = np.random.default_rng(100 + seed)
+    workspace = Workspace()
+    for n, d, ms in [(int(rng.integers(200, 600)), int(rng.integers(2, 40)), 30), (45, 3, 30), (2, 4, 5)]:
+        x = _points(kind, n, d, seed)
+        ref = _hdbscan_fit(x, max(2, min(ms, n)), ms, algorithm="generic")._single_linkage_tree
+        got = generic_single_linkage(x, ms, workspace)  # one workspace, reused across sizes
+        assert got.dtype == ref.dtype and got.shape == ref.shape
+        assert np.array_equal(got, ref), (kind, seed, n, d, ms)
+
+
+@pytest.mark.parametrize("algorithm", ["generic", "best"])
+def test_fit_tree_then_select_equals_a_fresh_fit_at_every_epsilon(algorithm):
+    x = _points("clusters", 400, 8, 3)
+    x[:200] += 0.05 * np.random.default_rng(4).normal(size=(200, 8))  # nested structure in two clusters
+    tree = fit_tree(x, 30, 30, algorithm=algorithm)
+    assert isinstance(tree, ClusterTree) and tree.splits
+    for method in ("eom", "leaf"):
+        for eps in (0.0, 0.002, 0.05, 0.5, 2.0):
+            fresh = _hdbscan_fit(
+                x, 30, 30, algorithm=algorithm, cluster_selection_method=method, cluster_selection_epsilon=eps
+            )
+            np.testing.assert_array_equal(select(tree, eps, method), fresh.labels_)
+    flat = fit_tree(np.random.default_rng(0).normal(size=(40, 3)), 30, 30, algorithm=algorithm)
+    assert not flat.splits and np.all(select(flat, 0.1) == -1)
+
+
+def _view_features(seed: int, n: int = 2400, dim: int = 12) -> np.ndarray:
+    """A planted three-level hierarchy (4 / 8 / 16 groups) with noise, float32 like a rendered view."""
+    rng = np.random.default_rng(seed)
+    basis = np.linalg.qr(rng.normal(size=(dim, dim)))[0]
+    fine = rng.integers(0, 16, n)
+    feat = 1.0 * basis[fine // 4] + 0.3 * basis[4 + (fine // 2) % 4] + 0.08 * basis[8 + fine % 4]
+    return (feat + 0.03 * rng.normal(size=feat.shape)).astype(np.float32), fine
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_recursive_hdbscan_fast_equals_the_reference(seed):
+    x, fine = _view_features(seed)
+    kw = dict(min_size=30, max_points=500, seed=seed)  # subsampled leaves and nearest-centroid joins
+    ref = recursive_hdbscan(x, EPS_SCHEDULE, method="reference", **kw)
+    assert len(ref) > 10
+    for workers in (1, 3):
+        got = recursive_hdbscan(x, EPS_SCHEDULE, workers=workers, **kw)
+        assert len(got) == len(ref)
+        assert all(np.array_equal(a, b) for a, b in zip(got, ref))
+    capped = recursive_hdbscan(x, EPS_SCHEDULE, max_nodes=7, workers=2, **kw)
+    assert len(capped) == 7 and all(np.array_equal(a, b) for a, b in zip(capped, ref))
+    groups = [fine == g for g in range(16)] + [fine // 4 == g for g in range(4)]
+    a = group_recall(got, groups, [5, 20, 1000], seeds=5).summary(auc_budgets=[])
+    b = group_recall(ref, groups, [5, 20, 1000], seeds=5).summary(auc_budgets=[])
+    assert a == b
+    with pytest.raises(InputError, match="method"):
+        recursive_hdbscan(x, EPS_SCHEDULE, method="approximate")
+
+
+def _iou_loop(scores, gt, thresholds):
+    out = []
+    for th in thresholds:
+        pred = scores >= th
+        union = np.count_nonzero(pred | gt)
+        out.append(np.count_nonzero(pred & gt) / union if union else 0.0)
+    return np.asarray(out)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_completeness_sweep_equals_a_loop_over_thresholds(seed):
+    rng = np.random.default_rng(seed)
+    t = threshold_grid(1000)
+    maps, masks = [], {"a": [], "b": []}
+    for v in range(3):
+        s = rng.random((13, 19))
+        s[rng.random(s.shape) < 0.3] = rng.choice(t, size=1)  # scores exactly on a threshold
+        s[rng.random(s.shape) < 0.2] = 1.0
+        maps.append(np.round(s, 2) if v == 1 else s)  # ties
+        masks["a"].append(rng.random(s.shape) < 0.3)
+        masks["b"].append(None if v == 2 else np.zeros(s.shape, bool) if v == 0 else s > 0.5)
+    for s, g in zip(maps, masks["a"]):
+        np.testing.assert_allclose(iou_curve(s, g, t), _iou_loop(s, g, t), rtol=0, atol=1e-12)
+    res = completeness(maps, masks, t)
+    for name, lv in res.levels.items():
+        curves = np.stack([_iou_loop(maps[v], masks[name][v], t) for v in lv.views])
+        np.testing.assert_allclose(lv.view_wise, curves.max(axis=1), rtol=0, atol=1e-12)
+        assert lv.view_thresholds == [float(t[i]) for i in curves.argmax(axis=1)]
+        shared = int(curves.sum(axis=0).argmax())
+        assert lv.level_threshold == float(t[shared])
+        np.testing.assert_allclose(lv.level_wise, curves[:, shared], rtol=0, atol=1e-12)
