@@ -84,15 +84,23 @@ def _view_features(seed: int, n: int = 2400, dim: int = 12) -> np.ndarray:
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_recursive_hdbscan_fast_equals_the_reference(seed):
+def test_recursive_hdbscan_fast_equals_the_reference(seed, monkeypatch):
+    from h2g_points.eval import recall
+
     x, fine = _view_features(seed)
     kw = dict(min_size=30, max_points=500, seed=seed)  # subsampled leaves and nearest-centroid joins
     ref = recursive_hdbscan(x, EPS_SCHEDULE, method="reference", **kw)
     assert len(ref) > 10
+    # trees of 100+ points go to the worker processes (the default threshold is for real views)
+    monkeypatch.setattr(recall, "_PARALLEL_MIN_POINTS", 100)
+    started = []
+    executor = recall._Fitter._executor
+    monkeypatch.setattr(recall._Fitter, "_executor", lambda self: started.append(1) or executor(self))
     for workers in (1, 3):
         got = recursive_hdbscan(x, EPS_SCHEDULE, workers=workers, **kw)
         assert len(got) == len(ref)
         assert all(np.array_equal(a, b) for a, b in zip(got, ref))
+        assert bool(started) == (workers > 1)
     capped = recursive_hdbscan(x, EPS_SCHEDULE, max_nodes=7, workers=2, **kw)
     assert len(capped) == 7 and all(np.array_equal(a, b) for a, b in zip(capped, ref))
     groups = [fine == g for g in range(16)] + [fine // 4 == g for g in range(4)]

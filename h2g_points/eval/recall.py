@@ -19,6 +19,12 @@ on ~10^5 pixels):
   ``get_clusters``); the labels equal a fresh ``HDBSCAN(cluster_selection_epsilon=eps).fit`` on the
   same sample (tested).
 
+How it is computed (the candidates do not depend on it; tested against the first implementation,
+``method="reference"``): the trees come from :mod:`h2g_points.utils.hdbscan_tree`, which builds
+hdbscan's ``generic`` single-linkage tree bit for bit with fewer passes over the n x n matrix; the
+trees that one epsilon needs are built together on ``workers`` processes; a leaf whose tree has no
+split at all is not selected from again (every epsilon would leave it whole).
+
 Scoring. For every ground-truth group the best IoU over the candidates; mIoU, R@0.50, R@0.75
 (fraction of groups with best IoU >= 0.50 / 0.75). Native uses all candidates; a budget K samples
 min(K, M) candidates at random, repeated for ``seeds`` seeds (seed ``base_seed + s``), and the metrics
@@ -64,6 +70,7 @@ def _fit_leaf(x, leaf: _Leaf, min_cluster_size: int, min_samples: int, workspace
 
     if callable(x):
         x = x()
+    x = np.asarray(x, dtype=np.float64)  # as the reference fits (float32 maps: an exact cast)
     leaf.tree = fit_tree(
         x, min_cluster_size, min_samples, algorithm=_algorithm(x.shape[0]), workspace=workspace
     )
@@ -130,50 +137,58 @@ def _nearest_centroid(
     return out
 
 
+_PARALLEL_MIN_POINTS = 1000  # smaller trees are built in this process while the workers run
+_WORKER_WORKSPACE = None  # in a worker process: its reused n x n buffer
+
+
+def _fit_remote(x: np.ndarray, min_cluster_size: int, min_samples: int):
+    """A leaf's tree in a worker process (one reused n x n workspace per process)."""
+    from h2g_points.utils.hdbscan_tree import Workspace, fit_tree
+
+    global _WORKER_WORKSPACE
+    if _WORKER_WORKSPACE is None:
+        _WORKER_WORKSPACE = Workspace()
+    x = np.asarray(x, dtype=np.float64)  # float32 samples travel at half the size; the cast is exact
+    return fit_tree(
+        x, min_cluster_size, min_samples, algorithm=_algorithm(x.shape[0]), workspace=_WORKER_WORKSPACE
+    )
+
+
 class _Fitter:
-    """Builds the trees of several leaves at once on ``workers`` threads (BLAS and most numpy passes
-    release the GIL); one reusable n x n workspace per thread."""
+    """Builds the trees of the leaves of one epsilon, on ``workers`` processes when there are several.
+
+    Each tree depends on its leaf's sample only, so where it is built does not change it. Python
+    threads would not help here: hdbscan's Prim's, ``label`` and ``condense_tree`` hold the GIL. The
+    worker processes (loky's reusable executor, one BLAS thread each) are started at the first large
+    tree and kept for later views; trees under ``_PARALLEL_MIN_POINTS`` points are built here
+    meanwhile.
+    """
 
     def __init__(self, workers: int):
-        import threading
-
         from h2g_points.utils.hdbscan_tree import Workspace
 
         self.workers = max(1, int(workers))
-        self._local = threading.local()
-        self._workspace_type = Workspace
-        self._pool = None
-        if self.workers > 1:
-            from concurrent.futures import ThreadPoolExecutor
+        self.workspace = Workspace()
 
-            self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="h2g-hdbscan")
+    def _executor(self):
+        from joblib.externals.loky import get_reusable_executor
 
-    def workspace(self):
-        ws = getattr(self._local, "ws", None)
-        if ws is None:
-            ws = self._local.ws = self._workspace_type()
-        return ws
+        single = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+        return get_reusable_executor(max_workers=self.workers, timeout=120, env=single)
 
     def fit_all(self, jobs) -> None:
-        """jobs: (features function, leaf, min_cluster_size, min_samples) without a tree yet."""
-
-        def run(job):
-            fx, leaf, mcs, ms = job
-            _fit_leaf(fx, leaf, mcs, ms, self.workspace())
-
-        if self._pool is None or len(jobs) < 2:
-            for job in jobs:
-                run(job)
-            return
-        from threadpoolctl import threadpool_limits
-
-        with threadpool_limits(1, user_api="blas"):  # the threads share the cores, not BLAS's pool
-            for _ in self._pool.map(run, jobs):
-                pass
-
-    def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown()
+        """jobs: (sample features function, leaf, min_cluster_size, min_samples) without a tree yet."""
+        parallel = self.workers > 1 and len(jobs) > 1
+        remote = [j for j in jobs if parallel and j[1].sample.size >= _PARALLEL_MIN_POINTS]
+        local = [j for j in jobs if not (parallel and j[1].sample.size >= _PARALLEL_MIN_POINTS)]
+        futures = []
+        if remote:
+            ex = self._executor()
+            futures = [(leaf, ex.submit(_fit_remote, fx(), mcs, ms)) for fx, leaf, mcs, ms in remote]
+        for fx, leaf, mcs, ms in local:
+            _fit_leaf(fx, leaf, mcs, ms, self.workspace)
+        for leaf, fut in futures:
+            leaf.tree = fut.result()
 
 
 def recursive_hdbscan(
@@ -195,8 +210,8 @@ def recursive_hdbscan(
     Returns the candidates as sorted int64 index arrays into the N points, in creation order
     (coarse to fine). See the module docstring for the procedure.
 
-    workers: threads that build the HDBSCAN trees of the leaves of one epsilon at once (the result does
-    not depend on it). method: ``"fast"`` (:mod:`h2g_points.utils.hdbscan_tree`) or ``"reference"``
+    workers: processes that build the HDBSCAN trees of the leaves of one epsilon at once (the result
+    does not depend on it; 1: everything in this process). method: ``"fast"`` (:mod:`h2g_points.utils.hdbscan_tree`) or ``"reference"``
     (an ``hdbscan.HDBSCAN`` fit per leaf, one thread); both give the same candidates.
     """
     if method not in ("fast", "reference"):
@@ -221,8 +236,11 @@ def recursive_hdbscan(
         sample = np.sort(rng.choice(n, max_points, replace=False)) if n > max_points else np.arange(n)
         return _Leaf(idx, sample)
 
+    def leaf_features(leaf: _Leaf) -> np.ndarray:  # the sample in the map's own precision
+        return x_all[leaf.idx[leaf.sample]]
+
     def sample_features(leaf: _Leaf) -> np.ndarray:
-        return x_all[leaf.idx[leaf.sample]].astype(np.float64)
+        return leaf_features(leaf).astype(np.float64)
 
     def splittable(leaf: _Leaf) -> bool:
         return not leaf.done and leaf.idx.size >= 2 * min_size and leaf.sample.size > min_samples
@@ -237,7 +255,7 @@ def recursive_hdbscan(
             if fast:  # the trees this epsilon needs, built together (the order of the leaves is kept)
                 fitter.fit_all(
                     [
-                        (lambda leaf=leaf: sample_features(leaf), leaf, min_size, min_samples)
+                        (lambda leaf=leaf: leaf_features(leaf), leaf, min_size, min_samples)
                         for leaf in leaves
                         if leaf.tree is None and splittable(leaf)
                     ]
@@ -252,7 +270,7 @@ def recursive_hdbscan(
                     continue
                 if fast:
                     if leaf.tree is None:  # fit_all built the others
-                        _fit_leaf(sample_features(leaf), leaf, min_size, min_samples, fitter.workspace())
+                        _fit_leaf(sample_features(leaf), leaf, min_size, min_samples, fitter.workspace)
                     if not leaf.tree.splits:  # all noise at every epsilon: it stays a leaf
                         leaf.done = True
                         next_leaves.append(leaf)
@@ -288,7 +306,6 @@ def recursive_hdbscan(
                 break
     finally:
         bar.close()
-        fitter.close()
     return candidates[:max_nodes]
 
 
