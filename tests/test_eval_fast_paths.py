@@ -1,7 +1,8 @@
 """The evaluation's fast paths give the same numbers as their references.
 
-- :func:`h2g_points.utils.hdbscan_tree.generic_single_linkage` against ``hdbscan.HDBSCAN(algorithm=
-  "generic")``'s single-linkage tree, bit for bit (ties and duplicate points included);
+- :func:`h2g_points.utils.hdbscan_tree.generic_single_linkage`, compiled and numpy backends, against
+  ``hdbscan.HDBSCAN(algorithm="generic")``'s single-linkage tree, bit for bit (ties and duplicate
+  points included);
 - ``fit_tree`` + ``select`` against fresh ``HDBSCAN(cluster_selection_epsilon=eps)`` fits;
 - group-recall candidates (``recursive_hdbscan``) of the fast path, on one thread and on several,
   against the first implementation (``method="reference"``), and so the recall metrics;
@@ -19,7 +20,14 @@ from h2g_points.errors import InputError
 from h2g_points.eval.completeness import completeness, iou_curve, threshold_grid
 from h2g_points.eval.recall import group_recall, recursive_hdbscan
 from h2g_points.export.config import EPS_SCHEDULE
-from h2g_points.utils.hdbscan_tree import ClusterTree, Workspace, fit_tree, generic_single_linkage, select
+from h2g_points.utils.hdbscan_tree import (
+    ClusterTree,
+    Workspace,
+    fit_tree,
+    generic_single_linkage,
+    native_core,
+    select,
+)
 
 
 def _hdbscan_fit(x, min_cluster_size, min_samples, **kw):
@@ -45,17 +53,36 @@ def _points(kind: str, n: int, d: int, seed: int) -> np.ndarray:
     return (centres + 0.01 * rng.normal(size=(n, d))).astype(np.float32).astype(np.float64)
 
 
+def _backend(name: str) -> str:
+    if name == "native" and native_core() is None:
+        pytest.skip("h2g_points.utils._hdbscan_core is not built (pip install -e .)")
+    return name
+
+
+@pytest.mark.parametrize("backend", ["numpy", "native"])
 @pytest.mark.parametrize("kind", ["gauss", "ties", "duplicates", "clusters"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_generic_single_linkage_equals_hdbscan_bit_for_bit(kind, seed):
+def test_generic_single_linkage_equals_hdbscan_bit_for_bit(kind, seed, backend):
+    backend = _backend(backend)
     rng = np.random.default_rng(100 + seed)
     workspace = Workspace()
-    for n, d, ms in [(int(rng.integers(200, 600)), int(rng.integers(2, 40)), 30), (45, 3, 30), (2, 4, 5)]:
+    sizes = [(int(rng.integers(200, 600)), int(rng.integers(2, 40)), 30), (45, 3, 30), (2, 4, 5), (300, 5, 1)]
+    for n, d, ms in sizes:
         x = _points(kind, n, d, seed)
         ref = _hdbscan_fit(x, max(2, min(ms, n)), ms, algorithm="generic")._single_linkage_tree
-        got = generic_single_linkage(x, ms, workspace)  # one workspace, reused across sizes
+        got = generic_single_linkage(x, ms, workspace, backend)  # one workspace, reused across sizes
         assert got.dtype == ref.dtype and got.shape == ref.shape
         assert np.array_equal(got, ref), (kind, seed, n, d, ms)
+
+
+def test_generic_single_linkage_backends_name_their_errors(monkeypatch):
+    with pytest.raises(ValueError, match="backend"):
+        generic_single_linkage(np.zeros((4, 2)), 2, backend="gpu")
+    with pytest.raises(ValueError, match="at least 2 points"):
+        generic_single_linkage(np.zeros((1, 2)), 2, backend="numpy")
+    monkeypatch.setenv("H2G_HDBSCAN_CORE", "0")
+    with pytest.raises(RuntimeError, match="not built"):
+        generic_single_linkage(np.zeros((4, 2)), 2, backend="native")
 
 
 @pytest.mark.parametrize("algorithm", ["generic", "best"])

@@ -9,12 +9,20 @@ points, so they build the tree once (:func:`fit_tree`) and select from it per ep
 
 ``algorithm="generic"`` is hdbscan's dense path (the full distance matrix; what hdbscan runs for
 ``algorithm="generic"``). :func:`generic_single_linkage` computes the same single-linkage tree,
-bit for bit, with fewer passes over the n x n matrix: the same BLAS product and the same arithmetic
-as sklearn's ``euclidean_distances``, core distances by a row-wise partition of the transposed
-formula (cache-sized blocks instead of a column-strided partition), the mutual-reachability matrix
-in one blocked pass into a reused buffer (no page faults per fit), then hdbscan's own Prim's
-(``mst_linkage_core``), sort and ``label``, so that ties are broken as hdbscan breaks them.
-Any other algorithm (``"best"``, ``"prims_kdtree"``, ...) runs ``hdbscan.HDBSCAN`` itself.
+bit for bit, with less work: the same BLAS product ``X X^T`` and the same arithmetic as sklearn's
+``euclidean_distances`` into a reused buffer (no page faults per fit), then
+
+- ``backend="native"`` (``h2g_points.utils._hdbscan_core``, from ``csrc/hdbscan_core.cpp``): core
+  distances and hdbscan's Prim's loop straight from the Gram matrix (the mutual-reachability matrix
+  is never formed), and hdbscan's ``label``, without the GIL;
+- ``backend="numpy"`` (the fallback and the specification): core distances by a row-wise partition
+  of the transposed formula in cache-sized blocks (instead of a column-strided partition), the
+  mutual-reachability matrix in one blocked pass, then hdbscan's own ``mst_linkage_core`` and
+  ``label``.
+
+Both sort the edges with numpy's ``argsort`` as hdbscan does, so ties are broken as hdbscan breaks
+them. ``H2G_HDBSCAN_CORE=0`` in the environment forces the numpy path. Any other algorithm
+(``"best"``, ``"prims_kdtree"``, ...) runs ``hdbscan.HDBSCAN`` itself.
 
     tree = fit_tree(x, min_cluster_size=30, algorithm="generic")   # x: [S, D] float64
     labels = select(tree, eps=0.1)                                  # int [S], -1 = noise
@@ -22,10 +30,29 @@ Any other algorithm (``"best"``, ``"prims_kdtree"``, ...) runs ``hdbscan.HDBSCAN
 
 from __future__ import annotations
 
+import os
 import warnings
 from dataclasses import dataclass
 
 import numpy as np
+
+_CORE: object | None = None
+_TRIED = False
+
+
+def native_core():
+    """The compiled module, or None when it is not built (or disabled by ``H2G_HDBSCAN_CORE=0``)."""
+    global _CORE, _TRIED
+    if os.environ.get("H2G_HDBSCAN_CORE", "1") == "0":
+        return None
+    if not _TRIED:
+        _TRIED = True
+        try:
+            from h2g_points.utils import _hdbscan_core
+        except ImportError:
+            _hdbscan_core = None
+        _CORE = _hdbscan_core
+    return _CORE
 
 
 @dataclass
@@ -59,13 +86,21 @@ def _block_rows(n: int) -> int:
     return max(8, (1 << 16) // max(1, n))  # ~512 KiB of float64 per block
 
 
-def generic_single_linkage(x: np.ndarray, min_samples: int, workspace: Workspace | None = None) -> np.ndarray:
+def generic_single_linkage(
+    x: np.ndarray, min_samples: int, workspace: Workspace | None = None, backend: str = "auto"
+) -> np.ndarray:
     """hdbscan's single-linkage tree of ``x`` [S, D] for ``algorithm="generic"``, bit for bit.
 
     Returns float64 [S - 1, 4] (left, right, distance, size), as ``HDBSCAN(...)._single_linkage_tree``.
+    backend: ``"native"``, ``"numpy"`` or ``"auto"`` (native when built).
     """
-    from hdbscan._hdbscan_linkage import label, mst_linkage_core
-
+    if backend not in ("auto", "native", "numpy"):
+        raise ValueError(
+            f"generic_single_linkage: backend expected 'auto', 'native' or 'numpy', got {backend!r}"
+        )
+    core = native_core() if backend != "numpy" else None
+    if backend == "native" and core is None:
+        raise RuntimeError("h2g_points.utils._hdbscan_core is not built (or H2G_HDBSCAN_CORE=0)")
     x = np.ascontiguousarray(x, dtype=np.float64)
     n = x.shape[0]
     if n < 2:
@@ -74,6 +109,18 @@ def generic_single_linkage(x: np.ndarray, min_samples: int, workspace: Workspace
     g = (workspace or Workspace()).matrix(n)
     np.matmul(x, x.T, out=g)  # the product sklearn's euclidean_distances takes (symmetric: syrk)
     sq = np.einsum("ij,ij->i", x, x)  # sklearn's row_norms(squared=True)
+    if core is not None:
+        mst = core.mst(g, sq, k)
+        mst = mst[np.argsort(mst.T[2]), :]  # as hdbscan's _hdbscan_generic sorts (same kind, same ties)
+        return core.label(mst)
+    return _numpy_single_linkage(g, sq, k)
+
+
+def _numpy_single_linkage(g: np.ndarray, sq: np.ndarray, k: int) -> np.ndarray:
+    """The numpy path of :func:`generic_single_linkage` from the Gram matrix ``g`` (overwritten)."""
+    from hdbscan._hdbscan_linkage import label, mst_linkage_core
+
+    n = g.shape[0]
     # sklearn: d2[i, j] = ((-2 g[i, j]) + sq[i]) + sq[j], clipped at 0, diagonal 0, then sqrt.
     # Column j of it is row j of ((-2 g) + sq[None, :]) + sq[:, None] (g is symmetric); its k-th
     # smallest (diagonal as -inf, i.e. 0 after clipping) is the squared core distance: clipping and
@@ -115,16 +162,18 @@ def fit_tree(
     *,
     algorithm: str = "best",
     workspace: Workspace | None = None,
+    backend: str = "auto",
 ) -> ClusterTree:
     """HDBSCAN's condensed tree and stabilities of ``x`` [S, D] (independent of epsilon).
 
-    ``algorithm`` as ``hdbscan.HDBSCAN``'s; ``"generic"`` runs :func:`generic_single_linkage`.
+    ``algorithm`` as ``hdbscan.HDBSCAN``'s; ``"generic"`` runs :func:`generic_single_linkage` (with
+    ``backend``).
     """
     from hdbscan._hdbscan_tree import compute_stability, condense_tree
 
     min_samples = min_cluster_size if min_samples is None else int(min_samples)
     if algorithm == "generic":
-        slt = generic_single_linkage(x, min_samples, workspace)
+        slt = generic_single_linkage(x, min_samples, workspace, backend)
     else:
         import hdbscan
 

@@ -1,0 +1,182 @@
+// HDBSCAN's dense ("generic") single-linkage tree from a Gram matrix, bit for bit as hdbscan builds
+// it, with pybind11 bindings (numpy in and out). The specification is the numpy path of
+// h2g_points/utils/hdbscan_tree.py (itself checked against hdbscan.HDBSCAN(algorithm="generic"));
+// tests/test_eval_fast_paths.py compares all three.
+//
+//   mst(g [n,n] f64, sq [n] f64, k) -> [n-1, 3] f64 (source, new node, distance), hdbscan's
+//       mst_linkage_core on the mutual-reachability matrix, which is never formed: with
+//       d2[i,j] = ((-2 g[i,j]) + sq[i]) + sq[j] (sklearn's euclidean_distances: g = X X^T from BLAS,
+//       sq the squared row norms), the squared core distance c2[j] is the k-th smallest of column j
+//       of d2 (the diagonal counting as 0 and smallest), clipped at 0, and the mutual reachability
+//       max(sqrt(max(d2, 0)), sqrt(c2[i]), sqrt(c2[j])) = sqrt(max(d2[i,j], c2[i], c2[j])) (sqrt is
+//       monotone and correctly rounded). g is symmetric (syrk), so column j of d2 is row j of
+//       ((-2 g) + sq[i]) + sq[j] with the additions in the other order; each is computed as written,
+//       so no rounding differs from numpy's. Prim's loop is hdbscan's: first minimum on ties.
+//   label(sorted_mst [n-1, 3] f64) -> [n-1, 4] f64, hdbscan's label (union-find relabelling).
+//
+// Built with -ffp-contract=off (no fused multiply-adds that numpy would not do). The GIL is released.
+#include <pybind11/numpy.h>
+#include <pybind11/pybind11.h>
+
+#include <algorithm>
+#include <cfloat>
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <stdexcept>
+#include <vector>
+
+namespace py = pybind11;
+
+namespace {
+
+// The k-th smallest (1-based) of the n - 1 off-diagonal values of row j of d2 (the diagonal, the
+// smallest value, is index 0 of numpy's partition, so this is its index k). Exact selection: the
+// k-th smallest of the first m values bounds it from above, the values not above that bound are
+// gathered (about k n / m of them) and nth_element picks from those.
+void core_distances(const double* g, const double* sq, int64_t n, int64_t k, double* c2) {
+    constexpr double INF = std::numeric_limits<double>::infinity();
+    const int64_t m = std::min<int64_t>(n, std::max<int64_t>(8 * k, 256));
+    std::vector<double> row(n), head(m), keep(n);
+    for (int64_t j = 0; j < n; ++j) {
+        const double* gj = g + j * n;
+        const double sj = sq[j];
+        for (int64_t i = 0; i < n; ++i) {
+            double t = -2.0 * gj[i];
+            t = t + sq[i];
+            row[i] = t + sj;  // d2[i, j] = ((-2 g[i,j]) + sq[i]) + sq[j], g[i,j] == g[j,i]
+        }
+        row[j] = INF;  // k <= n - 1 finite values remain
+        double kth;
+        if (m == n) {
+            std::nth_element(row.begin(), row.begin() + (k - 1), row.end());
+            kth = row[k - 1];
+        } else {
+            std::copy(row.begin(), row.begin() + m, head.begin());
+            std::nth_element(head.begin(), head.begin() + (k - 1), head.end());
+            const double bound = head[k - 1];  // >= the k-th smallest of the whole row
+            int64_t c = 0;
+            for (int64_t i = 0; i < n; ++i) {  // branch-free gather of the values <= bound
+                keep[c] = row[i];
+                c += row[i] <= bound;
+            }
+            std::nth_element(keep.begin(), keep.begin() + (k - 1), keep.begin() + c);
+            kth = keep[k - 1];
+        }
+        c2[j] = kth > 0.0 ? kth : 0.0;  // np.maximum(d2, 0) before the order statistic
+    }
+}
+
+// hdbscan's mst_linkage_core on the mutual reachability sqrt(max(d2[i,j], c2[i], c2[j])), one row at
+// a time. Nodes in the tree keep an infinite key, so that the update and the search need no test;
+// the search takes the first minimum, as hdbscan's strict '<' does.
+void prim(const double* g, const double* sq, const double* c2, int64_t n, double* out) {
+    constexpr double INF = std::numeric_limits<double>::infinity();
+    std::vector<double> cur(n, DBL_MAX), dist(n);
+    std::vector<int64_t> src(n, 0);
+    int64_t node = 0;
+    for (int64_t it = 1; it < n; ++it) {
+        cur[node] = INF;  // in the tree
+        const double* gu = g + node * n;
+        const double su = sq[node], cu = c2[node];
+        for (int64_t j = 0; j < n; ++j) {  // row `node` of the mutual reachability (vectorises)
+            double t = -2.0 * gu[j];
+            t = t + su;
+            t = t + sq[j];  // d2[node, j]
+            t = t > c2[j] ? t : c2[j];
+            t = t > cu ? t : cu;
+            dist[j] = std::sqrt(t);
+        }
+        for (int64_t j = 0; j < n; ++j) {  // in-tree keys are infinite: never lowered
+            const bool lower = dist[j] < cur[j] && cur[j] != INF;
+            cur[j] = lower ? dist[j] : cur[j];
+            src[j] = lower ? node : src[j];
+        }
+        double best = DBL_MAX;
+        int64_t best_node = 0;
+        for (int64_t j = 0; j < n; ++j) {
+            if (cur[j] < best) {
+                best = cur[j];
+                best_node = j;
+            }
+        }
+        out[3 * (it - 1) + 0] = (double)src[best_node];
+        out[3 * (it - 1) + 1] = (double)best_node;
+        out[3 * (it - 1) + 2] = best;
+        node = best_node;
+    }
+}
+
+void label(const double* L, int64_t m, double* out) {
+    const int64_t n = m + 1;
+    std::vector<int64_t> parent(2 * n - 1, -1), size(2 * n - 1, 0);
+    std::fill(size.begin(), size.begin() + n, 1);
+    int64_t next = n;
+    auto find = [&](int64_t x) {
+        int64_t r = x;
+        while (parent[r] != -1) r = parent[r];
+        while (x != r && parent[x] != r) {  // path compression (the root does not depend on it)
+            const int64_t p = parent[x];
+            parent[x] = r;
+            x = p;
+        }
+        return r;
+    };
+    for (int64_t e = 0; e < m; ++e) {
+        const int64_t a = (int64_t)L[3 * e], b = (int64_t)L[3 * e + 1];
+        const int64_t aa = find(a), bb = find(b);
+        out[4 * e + 0] = (double)aa;
+        out[4 * e + 1] = (double)bb;
+        out[4 * e + 2] = L[3 * e + 2];
+        out[4 * e + 3] = (double)(size[aa] + size[bb]);
+        size[next] = size[aa] + size[bb];
+        parent[aa] = next;
+        parent[bb] = next;
+        ++next;
+    }
+}
+
+using F64 = py::array_t<double, py::array::c_style>;
+
+py::array_t<double> mst_py(const F64& g, const F64& sq, int64_t k) {
+    if (g.ndim() != 2 || g.shape(0) != g.shape(1)) throw std::invalid_argument("_hdbscan_core.mst: g must be [n, n]");
+    const int64_t n = g.shape(0);
+    if (sq.ndim() != 1 || sq.shape(0) != n) throw std::invalid_argument("_hdbscan_core.mst: sq must be [n]");
+    if (n < 2 || k < 1 || k > n - 1) throw std::invalid_argument("_hdbscan_core.mst: expected n >= 2, 1 <= k <= n - 1");
+    py::array_t<double> out({n - 1, (int64_t)3});
+    const double *pg = g.data(), *ps = sq.data();
+    double* po = out.mutable_data();
+    {
+        py::gil_scoped_release release;
+        std::vector<double> c2(n);
+        core_distances(pg, ps, n, k, c2.data());
+        prim(pg, ps, c2.data(), n, po);
+    }
+    return out;
+}
+
+py::array_t<double> label_py(const F64& L) {
+    if (L.ndim() != 2 || L.shape(1) != 3) throw std::invalid_argument("_hdbscan_core.label: expected [m, 3]");
+    const int64_t m = L.shape(0);
+    py::array_t<double> out({m, (int64_t)4});
+    const double* pl = L.data();
+    double* po = out.mutable_data();
+    const int64_t n = m + 1;
+    for (int64_t e = 0; e < 2 * m; ++e) {
+        const double v = pl[3 * (e / 2) + (e % 2)];
+        if (!(v >= 0.0 && v < (double)n)) throw std::invalid_argument("_hdbscan_core.label: node out of range");
+    }
+    {
+        py::gil_scoped_release release;
+        label(pl, m, po);
+    }
+    return out;
+}
+
+}  // namespace
+
+PYBIND11_MODULE(_hdbscan_core, mod) {
+    mod.doc() = "HDBSCAN's generic single-linkage tree from a Gram matrix (see h2g_points/utils/csrc/hdbscan_core.cpp)";
+    mod.def("mst", &mst_py, py::arg("g").noconvert(), py::arg("sq").noconvert(), py::arg("k"));
+    mod.def("label", &label_py, py::arg("sorted_mst").noconvert());
+}
