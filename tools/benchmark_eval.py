@@ -50,6 +50,27 @@ def _cpu() -> float:
     return time.process_time()  # every thread of this process
 
 
+def _children_cpu() -> float:
+    """CPU seconds of this process's live descendants (the evaluation's worker processes), from /proc."""
+    tick = os.sysconf("SC_CLK_TCK")
+    stats = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                f = (d / "stat").read_text().rsplit(")", 1)[1].split()
+                stats[int(d.name)] = (int(f[1]), (int(f[11]) + int(f[12])) / tick)  # ppid, utime + stime
+            except (OSError, IndexError, ValueError):
+                continue
+    total, todo = 0.0, [os.getpid()]
+    while todo:
+        parent = todo.pop()
+        for pid, (ppid, cpu) in stats.items():
+            if ppid == parent:
+                total += cpu
+                todo.append(pid)
+    return total
+
+
 def planted_view(h: int, w: int, dim: int, seed: int = 0):
     rng = np.random.default_rng(seed)
     basis, _ = np.linalg.qr(rng.normal(size=(dim, min(dim, 28))))
@@ -171,9 +192,9 @@ def run_garfield(args) -> dict:
     apply_num_threads(cfg)
     out, gt, built = _prepare(args, cfg)
     load0 = os.getloadavg()
-    c0, t0 = _cpu(), time.perf_counter()
+    c0, k0, t0 = _cpu(), _children_cpu(), time.perf_counter()
     m = evaluate(out, gt, cfg)
-    wall, cpu = time.perf_counter() - t0, _cpu() - c0
+    wall, cpu, workers_cpu = time.perf_counter() - t0, _cpu() - c0, _children_cpu() - k0
     rec = m["group_recall"] or {}
     result = {
         "case": "garfield",
@@ -186,6 +207,7 @@ def run_garfield(args) -> dict:
         "num_threads": cfg.num_threads,
         "evaluate_wall_s": round(wall, 1),
         "evaluate_cpu_s": round(cpu, 1),
+        "evaluate_workers_cpu_s": round(workers_cpu, 1),
         "goal_wall_s_on_2_cores": 60,
         "completeness_view_wise": m["completeness"]["view_wise_mean"],
         "recall_native_miou": (rec.get("native") or {}).get("miou"),
@@ -214,9 +236,9 @@ def garfield_markdown(r: dict, argv: list[str]) -> str:
         f"`{r['command']}`: {r['query_sets']} query sets, group recall on {r['recall_views']} views "
         f"({r['candidates_per_view']:.0f} candidates per view), num_threads {r['num_threads']}.",
         "",
-        "| | wall s | CPU s (process) |",
+        "| | wall s | CPU s (main process + worker processes) |",
         "|---|---|---|",
-        f"| evaluate | {r['evaluate_wall_s']} | {r['evaluate_cpu_s']} |",
+        f"| evaluate | {r['evaluate_wall_s']} | {r['evaluate_cpu_s']} + {r['evaluate_workers_cpu_s']} |",
     ]
     if "reference" in r:
         ref = r["reference"]
