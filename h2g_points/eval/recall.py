@@ -157,11 +157,11 @@ def _fit_remote(x: np.ndarray, min_cluster_size: int, min_samples: int):
 class _Fitter:
     """Builds the trees of the leaves of one epsilon, on ``workers`` processes when there are several.
 
-    Each tree depends on its leaf's sample only, so where it is built does not change it. Python
-    threads would not help here: hdbscan's Prim's, ``label`` and ``condense_tree`` hold the GIL. The
-    worker processes (loky's reusable executor, one BLAS thread each) are started at the first large
-    tree and kept for later views; trees under ``_PARALLEL_MIN_POINTS`` points are built here
-    meanwhile.
+    Each tree depends on its leaf's sample only, so where it is built does not change it. Processes
+    rather than threads: hdbscan's ``condense_tree`` (and, without the compiled core, its Prim's and
+    ``label``) hold the GIL. The worker processes (loky's reusable executor, one BLAS thread each)
+    start at the first large tree and are kept for later views; trees under ``_PARALLEL_MIN_POINTS``
+    points are built in this process meanwhile.
     """
 
     def __init__(self, workers: int):
@@ -211,8 +211,9 @@ def recursive_hdbscan(
     (coarse to fine). See the module docstring for the procedure.
 
     workers: processes that build the HDBSCAN trees of the leaves of one epsilon at once (the result
-    does not depend on it; 1: everything in this process). method: ``"fast"`` (:mod:`h2g_points.utils.hdbscan_tree`) or ``"reference"``
-    (an ``hdbscan.HDBSCAN`` fit per leaf, one thread); both give the same candidates.
+    does not depend on it; 1: everything in this process). method: ``"fast"``
+    (:mod:`h2g_points.utils.hdbscan_tree`) or ``"reference"`` (the first implementation: an
+    ``hdbscan.HDBSCAN`` fit per leaf, in this process); both give the same candidates.
     """
     if method not in ("fast", "reference"):
         raise InputError(f"recursive_hdbscan: method expected 'fast' or 'reference', got {method!r}")
