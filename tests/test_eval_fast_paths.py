@@ -169,3 +169,35 @@ def test_completeness_sweep_equals_a_loop_over_thresholds(seed):
         shared = int(curves.sum(axis=0).argmax())
         assert lv.level_threshold == float(t[shared])
         np.testing.assert_allclose(lv.level_wise, curves[:, shared], rtol=0, atol=1e-12)
+
+
+def test_evaluate_on_worker_processes_equals_the_first_implementation(tmp_path, monkeypatch):
+    """``evaluate`` end to end: views on worker processes (num_threads=2) and in this process give the
+    metrics of the first implementation of the candidates."""
+    from _eval_plane import PlaneRenderer, label_maps, make_cameras
+
+    from h2g_points.config import load_config
+    from h2g_points.eval import pipeline
+    from h2g_points.eval.garfield import write_query_set
+
+    cams = make_cameras(3)
+    maps = [label_maps(c) for c in cams]
+    clicks = [(c + 0.5, r + 0.5) for r, c in (np.argwhere(m[1] == 5)[0] for m in maps)]
+    masks = {0: [m[0] == 2 for m in maps], 1: [m[1] == 5 for m in maps]}
+    write_query_set(tmp_path / "gt" / "query_0", cams, clicks, masks, {0: "coarse", 1: "fine"})
+    (tmp_path / "out").mkdir()
+
+    def run(threads: int) -> dict:
+        cfg = load_config(None, ["eval.budget_seeds=5", f"num_threads={threads}"])
+        m = pipeline.evaluate(tmp_path / "out", tmp_path / "gt", cfg, render_fn=PlaneRenderer(noise=0.08))
+        return {k: m[k] for k in ("completeness", "group_recall")}
+
+    on_workers, here = run(2), run(1)
+    fast = pipeline.view_candidates
+    monkeypatch.setattr(
+        pipeline, "view_candidates", lambda *a, **k: fast(*a, **{**k, "method": "reference", "workers": 1})
+    )
+    reference = run(1)
+    assert on_workers == here == reference
+    rec = reference["group_recall"]
+    assert rec["views"] == 3 and rec["candidates_per_view"] >= 5 and 0.99 < rec["native"]["miou"] < 1.0

@@ -98,6 +98,43 @@ def _candidates(tangent: np.ndarray, ec, seed: int, workers: int = 1) -> list[np
     )
 
 
+class _RecallViews:
+    """Group recall of the evaluated views, in the order they are added.
+
+    With several workers and several views, each view goes to a worker process as a whole (its
+    candidates and scores run there on one thread) while this process renders the next views; at most
+    ``workers`` views wait in the queue, so that few tangent maps are held at once. With one view the
+    workers build the HDBSCAN trees of that view instead (``recursive_hdbscan(workers=...)``).
+    The results do not depend on where they are computed.
+    """
+
+    def __init__(self, ec, workers: int, views: int):
+        self.ec = ec
+        self.workers = max(1, int(workers))
+        self.per_view = self.workers > 1 and views > 1
+        self._items: list = []
+
+    def add(self, tangent: np.ndarray, gt_masks: list[np.ndarray], seed: int) -> None:
+        if not self.per_view:
+            self._items.append(_recall(tangent, gt_masks, self.ec, seed, self.workers))
+            return
+        from concurrent.futures import FIRST_COMPLETED, wait
+
+        from h2g_points.eval.recall import worker_pool
+
+        busy = [f for f in self._items if not f.done()]
+        while len(busy) >= 2 * self.workers:
+            wait(busy, return_when=FIRST_COMPLETED)
+            busy = [f for f in busy if not f.done()]
+        self._items.append(worker_pool(self.workers).submit(_recall, tangent, gt_masks, self.ec, seed, 1))
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def results(self) -> list[RecallResult]:
+        return [r.result() if not isinstance(r, RecallResult) else r for r in self._items]
+
+
 def _recall(tangent: np.ndarray, gt_masks: list[np.ndarray], ec, seed: int, workers: int = 1) -> RecallResult:
     groups = [m for m in gt_masks if int(np.count_nonzero(m)) >= ec.min_gt_pixels]
     cands = _candidates(tangent, ec, seed, workers)
@@ -190,7 +227,11 @@ def _evaluate_garfield(gt_dir: Path, ec, render_fn: RenderFn, transform, workers
             raise InputError(f"transform: expected a 4x4 matrix, got shape {list(t.shape)}")
     sets = read_query_sets(gt_dir, t)
     thresholds = threshold_grid(ec.thresholds, ec.max_threshold)
-    per_query, results, recalls = [], [], []
+    per_query, results = [], []
+    n_recall = sum(1 for q in sets for m in q.all_masks if m)
+    if ec.max_recall_views > 0:
+        n_recall = min(n_recall, ec.max_recall_views)
+    recalls = _RecallViews(ec, workers, n_recall)
     total = sum(len(q.cameras) for q in sets)
     bar = progress(total=total, desc="eval views")
     for qi, qs in enumerate(sets):
@@ -199,11 +240,7 @@ def _evaluate_garfield(gt_dir: Path, ec, render_fn: RenderFn, transform, workers
             tangent = _render(render_fn, cam)
             maps.append(affinity_map(tangent, qs.clicks[vi]))
             if qs.all_masks[vi] and (ec.max_recall_views <= 0 or len(recalls) < ec.max_recall_views):
-                recalls.append(
-                    _recall(
-                        tangent, qs.all_masks[vi], ec, seed=ec.base_seed + 1000 * qi + vi, workers=workers
-                    )
-                )
+                recalls.add(tangent, qs.all_masks[vi], seed=ec.base_seed + 1000 * qi + vi)
             del tangent
             bar.update(1)
         res = completeness(maps, qs.masks, thresholds)
@@ -214,7 +251,7 @@ def _evaluate_garfield(gt_dir: Path, ec, render_fn: RenderFn, transform, workers
     comp["per_query"] = per_query
     return {
         "completeness": comp,
-        "group_recall": pool_recall(recalls).summary(ec.auc_budgets) if recalls else None,
+        "group_recall": pool_recall(recalls.results()).summary(ec.auc_budgets) if len(recalls) else None,
         "points": None,
     }
 
@@ -283,7 +320,7 @@ def _evaluate_synthetic(
     needed = sorted(set(recall_views) | {v for q in queries for v in q.views})
     thresholds = threshold_grid(ec.thresholds, ec.max_threshold)
     score_maps: dict[tuple[int, int], np.ndarray] = {}
-    recalls = []
+    recalls = _RecallViews(ec, workers, len(recall_views))
     for vi in progress(needed, desc="eval views"):
         cam = views[vi]
         tangent = _render(render_fn, cam)
@@ -293,7 +330,7 @@ def _evaluate_synthetic(
         if vi in recall_views:
             groups = [m for _, _, m in view_groups(labels_of(vi), ec.min_gt_pixels)]
             if groups:
-                recalls.append(_recall(tangent, groups, ec, seed=ec.base_seed + vi, workers=workers))
+                recalls.add(tangent, groups, seed=ec.base_seed + vi)
         del tangent
     results, per_query = [], []
     for qi, q in enumerate(queries):
@@ -318,7 +355,7 @@ def _evaluate_synthetic(
         "views": [v.name for v in views[:recall_count]],
         "query_views_from": queries_from,
         "completeness": comp,
-        "group_recall": pool_recall(recalls).summary(ec.auc_budgets) if recalls else None,
+        "group_recall": pool_recall(recalls.results()).summary(ec.auc_budgets) if len(recalls) else None,
         "points": points,
     }
 

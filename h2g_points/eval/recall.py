@@ -138,6 +138,18 @@ def _nearest_centroid(
 
 
 _PARALLEL_MIN_POINTS = 1000  # smaller trees are built in this process while the workers run
+
+
+def worker_pool(workers: int):
+    """The evaluation's worker processes: loky's reusable executor (kept between calls, idle workers
+    leave after two minutes), one BLAS thread and no progress bars in each."""
+    from joblib.externals.loky import get_reusable_executor
+
+    env = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+    env["H2G_PROGRESS"] = "0"
+    return get_reusable_executor(max_workers=max(1, int(workers)), timeout=120, env=env)
+
+
 _WORKER_WORKSPACE = None  # in a worker process: its reused n x n buffer
 
 
@@ -171,10 +183,7 @@ class _Fitter:
         self.workspace = Workspace()
 
     def _executor(self):
-        from joblib.externals.loky import get_reusable_executor
-
-        single = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
-        return get_reusable_executor(max_workers=self.workers, timeout=120, env=single)
+        return worker_pool(self.workers)
 
     def fit_all(self, jobs) -> None:
         """jobs: (sample features function, leaf, min_cluster_size, min_samples) without a tree yet."""
