@@ -75,6 +75,24 @@ def test_generic_single_linkage_equals_hdbscan_bit_for_bit(kind, seed, backend):
         assert np.array_equal(got, ref), (kind, seed, n, d, ms)
 
 
+@pytest.mark.parametrize("kind", ["gauss", "ties", "duplicates"])
+def test_condense_equals_hdbscans_condense_tree_row_for_row(kind):
+    from hdbscan._hdbscan_tree import condense_tree
+
+    from h2g_points.utils.hdbscan_tree import condense
+
+    _backend("native")
+    rng = np.random.default_rng(7)
+    for n in (2, 31, 250, 700):
+        slt = generic_single_linkage(_points(kind, n, 6, n), int(rng.integers(1, 35)), backend="numpy")
+        for mcs in (2, 5, 30, 120):
+            ref = condense_tree(slt, mcs)
+            got = condense(slt, mcs)
+            assert got.dtype == ref.dtype and np.array_equal(got, ref), (kind, n, mcs)
+    with pytest.raises(ValueError, match="single-linkage tree"):
+        condense(np.array([[0.0, 5.0, 1.0, 2.0]]), 2)
+
+
 def test_generic_single_linkage_backends_name_their_errors(monkeypatch):
     with pytest.raises(ValueError, match="backend"):
         generic_single_linkage(np.zeros((4, 2)), 2, backend="gpu")

@@ -14,7 +14,7 @@ bit for bit, with less work: the same BLAS product ``X X^T`` and the same arithm
 
 - ``backend="native"`` (``h2g_points.utils._hdbscan_core``, from ``csrc/hdbscan_core.cpp``): core
   distances and hdbscan's Prim's loop straight from the Gram matrix (the mutual-reachability matrix
-  is never formed), and hdbscan's ``label``, without the GIL;
+  is never formed), hdbscan's ``label`` and ``condense_tree``, without the GIL;
 - ``backend="numpy"`` (the fallback and the specification): core distances by a row-wise partition
   of the transposed formula in cache-sized blocks (instead of a column-strided partition), the
   mutual-reachability matrix in one blocked pass, then hdbscan's own ``mst_linkage_core`` and
@@ -169,7 +169,7 @@ def fit_tree(
     ``algorithm`` as ``hdbscan.HDBSCAN``'s; ``"generic"`` runs :func:`generic_single_linkage` (with
     ``backend``).
     """
-    from hdbscan._hdbscan_tree import compute_stability, condense_tree
+    from hdbscan._hdbscan_tree import compute_stability
 
     min_samples = min_cluster_size if min_samples is None else int(min_samples)
     if algorithm == "generic":
@@ -186,8 +186,28 @@ def fit_tree(
                 core_dist_n_jobs=1,
             ).fit(x)
         slt = model._single_linkage_tree
-    condensed = condense_tree(slt, int(min_cluster_size))
+    condensed = condense(slt, int(min_cluster_size), backend)
     return ClusterTree(condensed, compute_stability(condensed))
+
+
+CONDENSED_DTYPE = np.dtype(
+    [("parent", np.intp), ("child", np.intp), ("lambda_val", float), ("child_size", np.intp)]
+)
+
+
+def condense(single_linkage_tree: np.ndarray, min_cluster_size: int, backend: str = "auto") -> np.ndarray:
+    """hdbscan's ``condense_tree`` (the compiled core's copy of it when built: the same rows in the
+    same order, without the GIL)."""
+    from hdbscan._hdbscan_tree import condense_tree
+
+    core = native_core() if backend != "numpy" else None
+    slt = np.ascontiguousarray(single_linkage_tree, dtype=np.float64)
+    if core is None or not hasattr(core, "condense_tree") or slt.shape[0] == 0:
+        return condense_tree(slt, int(min_cluster_size))
+    parent, child, lam, size = core.condense_tree(slt, int(min_cluster_size))
+    out = np.empty(parent.shape[0], dtype=CONDENSED_DTYPE)
+    out["parent"], out["child"], out["lambda_val"], out["child_size"] = parent, child, lam, size
+    return out
 
 
 def select(

@@ -13,6 +13,8 @@
 //       ((-2 g) + sq[i]) + sq[j] with the additions in the other order; each is computed as written,
 //       so no rounding differs from numpy's. Prim's loop is hdbscan's: first minimum on ties.
 //   label(sorted_mst [n-1, 3] f64) -> [n-1, 4] f64, hdbscan's label (union-find relabelling).
+//   condense_tree(slt [n-1, 4] f64, min_cluster_size) -> (parent, child, lambda_val, child_size),
+//       the columns of hdbscan's condense_tree, row for row.
 //
 // Built with -ffp-contract=off (no fused multiply-adds that numpy would not do). The GIL is released.
 #include <pybind11/numpy.h>
@@ -136,6 +138,71 @@ void label(const double* L, int64_t m, double* out) {
     }
 }
 
+// hdbscan's condense_tree (_hdbscan_tree.pyx): the same breadth-first order over the same tree, so
+// the same rows in the same order and the same new cluster labels.
+struct Condensed {
+    std::vector<int64_t> parent, child, size;
+    std::vector<double> lambda;
+};
+
+void bfs(const double* h, int64_t num_points, int64_t root, std::vector<int64_t>& out) {
+    out.clear();
+    out.push_back(root);
+    for (size_t q = 0; q < out.size(); ++q) {  // FIFO: level by level, left before right
+        const int64_t x = out[q];
+        if (x >= num_points) {
+            out.push_back((int64_t)h[4 * (x - num_points)]);
+            out.push_back((int64_t)h[4 * (x - num_points) + 1]);
+        }
+    }
+}
+
+void condense(const double* h, int64_t m, int64_t min_cluster_size, Condensed& c) {
+    const int64_t root = 2 * m, num_points = m + 1;
+    int64_t next_label = num_points + 1;
+    std::vector<int64_t> nodes, sub;
+    bfs(h, num_points, root, nodes);
+    std::vector<int64_t> relabel(root + 1, 0);
+    relabel[root] = num_points;
+    std::vector<int8_t> ignore(nodes.size(), 0);
+    auto emit = [&](int64_t p, int64_t ch, double lam, int64_t sz) {
+        c.parent.push_back(p);
+        c.child.push_back(ch);
+        c.lambda.push_back(lam);
+        c.size.push_back(sz);
+    };
+    auto count = [&](int64_t x) { return x >= num_points ? (int64_t)h[4 * (x - num_points) + 3] : (int64_t)1; };
+    auto drop = [&](int64_t from, int64_t node, double lam) {  // the points of a runt leave at lam
+        bfs(h, num_points, from, sub);
+        for (int64_t s : sub) {
+            if (s < num_points) emit(relabel[node], s, lam, 1);
+            ignore[s] = 1;
+        }
+    };
+    for (int64_t node : nodes) {
+        if (ignore[node] || node < num_points) continue;
+        const double* row = h + 4 * (node - num_points);
+        const int64_t left = (int64_t)row[0], right = (int64_t)row[1];
+        const double lam = row[2] > 0.0 ? 1.0 / row[2] : std::numeric_limits<double>::infinity();
+        const int64_t lc = count(left), rc = count(right);
+        if (lc >= min_cluster_size && rc >= min_cluster_size) {
+            relabel[left] = next_label++;
+            emit(relabel[node], relabel[left], lam, lc);
+            relabel[right] = next_label++;
+            emit(relabel[node], relabel[right], lam, rc);
+        } else if (lc < min_cluster_size && rc < min_cluster_size) {
+            drop(left, node, lam);
+            drop(right, node, lam);
+        } else if (lc < min_cluster_size) {
+            relabel[right] = relabel[node];
+            drop(left, node, lam);
+        } else {
+            relabel[left] = relabel[node];
+            drop(right, node, lam);
+        }
+    }
+}
+
 using F64 = py::array_t<double, py::array::c_style>;
 
 py::array_t<double> mst_py(const F64& g, const F64& sq, int64_t k) {
@@ -173,10 +240,41 @@ py::array_t<double> label_py(const F64& L) {
     return out;
 }
 
+py::tuple condense_py(const F64& h, int64_t min_cluster_size) {
+    if (h.ndim() != 2 || h.shape(1) != 4 || h.shape(0) < 1)
+        throw std::invalid_argument("_hdbscan_core.condense_tree: expected a single-linkage tree [n - 1, 4]");
+    const int64_t m = h.shape(0);
+    const double* ph = h.data();
+    for (int64_t e = 0; e < m; ++e)
+        for (int c = 0; c < 2; ++c) {
+            const double v = ph[4 * e + c];
+            if (!(v >= 0.0 && v < (double)(m + 1 + e)))  // a merge names points or earlier merges
+                throw std::invalid_argument("_hdbscan_core.condense_tree: not a single-linkage tree");
+        }
+    Condensed c;
+    {
+        py::gil_scoped_release release;
+        c.parent.reserve(2 * (m + 1));
+        c.child.reserve(2 * (m + 1));
+        c.lambda.reserve(2 * (m + 1));
+        c.size.reserve(2 * (m + 1));
+        condense(ph, m, min_cluster_size, c);
+    }
+    const auto k = (py::ssize_t)c.parent.size();
+    py::array_t<int64_t> parent(k), child(k), size(k);
+    py::array_t<double> lambda(k);
+    std::copy(c.parent.begin(), c.parent.end(), parent.mutable_data());
+    std::copy(c.child.begin(), c.child.end(), child.mutable_data());
+    std::copy(c.lambda.begin(), c.lambda.end(), lambda.mutable_data());
+    std::copy(c.size.begin(), c.size.end(), size.mutable_data());
+    return py::make_tuple(parent, child, lambda, size);
+}
+
 }  // namespace
 
 PYBIND11_MODULE(_hdbscan_core, mod) {
     mod.doc() = "HDBSCAN's generic single-linkage tree from a Gram matrix (see h2g_points/utils/csrc/hdbscan_core.cpp)";
     mod.def("mst", &mst_py, py::arg("g").noconvert(), py::arg("sq").noconvert(), py::arg("k"));
     mod.def("label", &label_py, py::arg("sorted_mst").noconvert());
+    mod.def("condense_tree", &condense_py, py::arg("single_linkage_tree").noconvert(), py::arg("min_cluster_size"));
 }
