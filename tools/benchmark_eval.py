@@ -14,12 +14,14 @@ training) unless ``--out`` names an output folder that holds its scene in ``OUT/
     python tools/benchmark_eval.py --threads 1 --no-write           # one thread: CPU time is the figure
     python tools/benchmark_eval.py --threads 1 --reference --no-write   # + before/after per view
 
-Timed: the whole ``evaluate`` (wall and process CPU seconds; with one thread the CPU time hardly
-depends on other jobs on the machine). ``--reference`` then renders each recall view once more and
-times its group-recall candidates twice on one thread, with the first implementation
-(``method="reference"``: an ``hdbscan.HDBSCAN`` fit per leaf) and with the fast one, checks that the
-candidates are identical, and estimates the first implementation's whole ``evaluate`` as
-``evaluate - fast candidates + reference candidates`` (the rest did not change).
+Timed: the whole ``evaluate`` (wall seconds, and CPU seconds of this process and of the worker
+processes that take the views when num_threads > 1; with one thread the CPU time depends less on
+other jobs on the machine than the wall time, though a busy sibling core still inflates it).
+``--reference`` then renders each recall view once more and times its group-recall candidates twice
+on one thread, with the first implementation (``method="reference"``: an ``hdbscan.HDBSCAN`` fit
+per leaf) and with the fast one, checks that the candidates are identical, and estimates the first
+implementation's whole ``evaluate`` as ``evaluate - fast candidates + reference candidates`` (the
+rest did not change).
 
 ``--case planted``: one planted [H, W, D] view (4 coarse quadrants, 2 medium halves each, 2 fine halves
 each: 28 groups; features 1.0 / 0.3 / 0.08 apart plus noise in a random basis): one 3D Completeness
