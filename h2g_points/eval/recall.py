@@ -219,8 +219,9 @@ def recursive_hdbscan(
     Returns the candidates as sorted int64 index arrays into the N points, in creation order
     (coarse to fine). See the module docstring for the procedure.
 
-    workers: processes that build the HDBSCAN trees of the leaves of one epsilon at once (the result
-    does not depend on it; 1: everything in this process). method: ``"fast"``
+    workers: the cores it uses: with several, worker processes build the HDBSCAN trees of the leaves
+    of one epsilon at once; with 1, everything runs here on one thread, BLAS included (the result
+    does not depend on it). method: ``"fast"``
     (:mod:`h2g_points.utils.hdbscan_tree`) or ``"reference"`` (the first implementation: an
     ``hdbscan.HDBSCAN`` fit per leaf, in this process); both give the same candidates.
     """
@@ -257,9 +258,13 @@ def recursive_hdbscan(
 
     leaves = [make_leaf(np.arange(x_all.shape[0], dtype=np.int64))]
     candidates: list[np.ndarray] = []
+    from threadpoolctl import threadpool_limits
+
     from h2g_points.utils.progress import progress
 
     bar = progress(list(eps_schedule), desc=progress_desc or "group candidates", leave=False)
+    # one BLAS thread here: the parallel work is the worker processes' (with workers=1, one core)
+    limits = threadpool_limits(1, user_api="blas") if fast else None
     try:
         for eps in bar:
             if fast:  # the trees this epsilon needs, built together (the order of the leaves is kept)
@@ -316,6 +321,8 @@ def recursive_hdbscan(
                 break
     finally:
         bar.close()
+        if limits is not None:
+            limits.restore_original_limits()
     return candidates[:max_nodes]
 
 
