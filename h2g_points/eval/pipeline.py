@@ -75,7 +75,18 @@ def _render(render_fn: RenderFn, cam) -> np.ndarray:
     return t
 
 
-def _candidates(tangent: np.ndarray, ec, seed: int) -> list[np.ndarray]:
+def _workers(cfg) -> int:
+    """Threads for the group-recall candidates: ``num_threads``, or every core this process may use."""
+    n = int(getattr(cfg, "num_threads", 0) or 0)
+    if n > 0:
+        return n
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _candidates(tangent: np.ndarray, ec, seed: int, workers: int = 1) -> list[np.ndarray]:
     return view_candidates(
         tangent,
         ec.eps_schedule,
@@ -83,12 +94,50 @@ def _candidates(tangent: np.ndarray, ec, seed: int) -> list[np.ndarray]:
         max_nodes=ec.max_candidates,
         max_points=ec.max_cluster_points,
         seed=seed,
+        workers=workers,
     )
 
 
-def _recall(tangent: np.ndarray, gt_masks: list[np.ndarray], ec, seed: int) -> RecallResult:
+class _RecallViews:
+    """Group recall of the evaluated views, in the order they are added.
+
+    With several workers and several views, each view goes to a worker process as a whole (its
+    candidates and scores run there on one thread) while this process renders the next views; at most
+    ``workers`` views wait in the queue, so that few tangent maps are held at once. With one view the
+    workers build the HDBSCAN trees of that view instead (``recursive_hdbscan(workers=...)``).
+    The results do not depend on where they are computed.
+    """
+
+    def __init__(self, ec, workers: int, views: int):
+        self.ec = ec
+        self.workers = max(1, int(workers))
+        self.per_view = self.workers > 1 and views > 1
+        self._items: list = []
+
+    def add(self, tangent: np.ndarray, gt_masks: list[np.ndarray], seed: int) -> None:
+        if not self.per_view:
+            self._items.append(_recall(tangent, gt_masks, self.ec, seed, self.workers))
+            return
+        from concurrent.futures import FIRST_COMPLETED, wait
+
+        from h2g_points.eval.recall import worker_pool
+
+        busy = [f for f in self._items if not f.done()]
+        while len(busy) >= 2 * self.workers:
+            wait(busy, return_when=FIRST_COMPLETED)
+            busy = [f for f in busy if not f.done()]
+        self._items.append(worker_pool(self.workers).submit(_recall, tangent, gt_masks, self.ec, seed, 1))
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def results(self) -> list[RecallResult]:
+        return [r.result() if not isinstance(r, RecallResult) else r for r in self._items]
+
+
+def _recall(tangent: np.ndarray, gt_masks: list[np.ndarray], ec, seed: int, workers: int = 1) -> RecallResult:
     groups = [m for m in gt_masks if int(np.count_nonzero(m)) >= ec.min_gt_pixels]
-    cands = _candidates(tangent, ec, seed)
+    cands = _candidates(tangent, ec, seed, workers)
     return group_recall(
         cands,
         groups,
@@ -158,10 +207,11 @@ def evaluate(
     check_writable(out_dir.root)
     remove_stale_tmp(out_dir.root)  # metrics files of killed runs
     t0 = time.perf_counter()
+    workers = _workers(cfg)
     if layout == "synthetic":
-        metrics = _evaluate_synthetic(out_dir, gt_dir, ec, render_fn, cfg.seed, cfg.scene)
+        metrics = _evaluate_synthetic(out_dir, gt_dir, ec, render_fn, cfg.seed, cfg.scene, workers)
     else:
-        metrics = _evaluate_garfield(sets, ec, render_fn)
+        metrics = _evaluate_garfield(sets, ec, render_fn, workers)
     metrics = {
         "out": str(out_dir.root.resolve()),
         "gt": str(gt_dir.resolve()),
@@ -262,9 +312,13 @@ def _read_garfield(gt_dir: Path, transform) -> list:
     return read_query_sets(gt_dir, t)
 
 
-def _evaluate_garfield(sets: list, ec, render_fn: RenderFn) -> dict:
+def _evaluate_garfield(sets: list, ec, render_fn: RenderFn, workers: int = 1) -> dict:
     thresholds = threshold_grid(ec.thresholds, ec.max_threshold)
-    per_query, results, recalls = [], [], []
+    per_query, results = [], []
+    n_recall = sum(1 for q in sets for m in q.all_masks if m)
+    if ec.max_recall_views > 0:
+        n_recall = min(n_recall, ec.max_recall_views)
+    recalls = _RecallViews(ec, workers, n_recall)
     total = sum(len(q.cameras) for q in sets)
     bar = progress(total=total, desc="eval views")
     for qi, qs in enumerate(sets):
@@ -273,7 +327,7 @@ def _evaluate_garfield(sets: list, ec, render_fn: RenderFn) -> dict:
             tangent = _render(render_fn, cam)
             maps.append(affinity_map(tangent, qs.clicks[vi]))
             if qs.all_masks[vi] and (ec.max_recall_views <= 0 or len(recalls) < ec.max_recall_views):
-                recalls.append(_recall(tangent, qs.all_masks[vi], ec, seed=ec.base_seed + 1000 * qi + vi))
+                recalls.add(tangent, qs.all_masks[vi], seed=ec.base_seed + 1000 * qi + vi)
             del tangent
             bar.update(1)
         res = completeness(maps, qs.masks, thresholds)
@@ -284,12 +338,14 @@ def _evaluate_garfield(sets: list, ec, render_fn: RenderFn) -> dict:
     comp["per_query"] = per_query
     return {
         "completeness": comp,
-        "group_recall": pool_recall(recalls).summary(ec.auc_budgets) if recalls else None,
+        "group_recall": pool_recall(recalls.results()).summary(ec.auc_budgets) if len(recalls) else None,
         "points": None,
     }
 
 
-def _evaluate_synthetic(out_dir: OutDir, gt_dir: Path, ec, render_fn: RenderFn, seed: int, scene_cfg) -> dict:
+def _evaluate_synthetic(
+    out_dir: OutDir, gt_dir: Path, ec, render_fn: RenderFn, seed: int, scene_cfg, workers: int = 1
+) -> dict:
     import dataclasses
 
     from h2g_points.eval.points import point_metrics, read_point_labels, read_points_levels
@@ -351,7 +407,7 @@ def _evaluate_synthetic(out_dir: OutDir, gt_dir: Path, ec, render_fn: RenderFn, 
     needed = sorted(set(recall_views) | {v for q in queries for v in q.views})
     thresholds = threshold_grid(ec.thresholds, ec.max_threshold)
     score_maps: dict[tuple[int, int], np.ndarray] = {}
-    recalls = []
+    recalls = _RecallViews(ec, workers, len(recall_views))
     for vi in progress(needed, desc="eval views"):
         cam = views[vi]
         tangent = _render(render_fn, cam)
@@ -361,7 +417,7 @@ def _evaluate_synthetic(out_dir: OutDir, gt_dir: Path, ec, render_fn: RenderFn, 
         if vi in recall_views:
             groups = [m for _, _, m in view_groups(labels_of(vi), ec.min_gt_pixels)]
             if groups:
-                recalls.append(_recall(tangent, groups, ec, seed=ec.base_seed + vi))
+                recalls.add(tangent, groups, seed=ec.base_seed + vi)
         del tangent
     results, per_query = [], []
     for qi, q in enumerate(queries):
@@ -386,7 +442,7 @@ def _evaluate_synthetic(out_dir: OutDir, gt_dir: Path, ec, render_fn: RenderFn, 
         "views": [v.name for v in views[:recall_count]],
         "query_views_from": queries_from,
         "completeness": comp,
-        "group_recall": pool_recall(recalls).summary(ec.auc_budgets) if recalls else None,
+        "group_recall": pool_recall(recalls.results()).summary(ec.auc_budgets) if len(recalls) else None,
         "points": points,
     }
 

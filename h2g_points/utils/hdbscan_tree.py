@@ -1,0 +1,233 @@
+"""HDBSCAN's cluster hierarchy, built once and re-selected at any cluster-selection epsilon.
+
+HDBSCAN (``hdbscan.HDBSCAN``) builds a single-linkage tree of the mutual-reachability distances,
+condenses it (``min_cluster_size``) and computes cluster stabilities; none of this depends on
+``cluster_selection_epsilon``, which only changes which clusters of the condensed tree are selected.
+The export's hierarchy and the evaluation's group-recall candidates both sweep epsilon over the same
+points, so they build the tree once (:func:`fit_tree`) and select from it per epsilon
+(:func:`select`); the labels equal those of a fresh ``HDBSCAN(cluster_selection_epsilon=eps).fit``.
+
+``algorithm="generic"`` is hdbscan's dense path (the full distance matrix; what hdbscan runs for
+``algorithm="generic"``). :func:`generic_single_linkage` computes the same single-linkage tree,
+bit for bit, with less work: the same BLAS product ``X X^T`` and the same arithmetic as sklearn's
+``euclidean_distances`` into a reused buffer (no page faults per fit), then
+
+- ``backend="native"`` (``h2g_points.utils._hdbscan_core``, from ``csrc/hdbscan_core.cpp``): core
+  distances and hdbscan's Prim's loop straight from the Gram matrix (the mutual-reachability matrix
+  is never formed), hdbscan's ``label`` and ``condense_tree``, without the GIL;
+- ``backend="numpy"`` (the fallback and the specification): core distances by a row-wise partition
+  of the transposed formula in cache-sized blocks (instead of a column-strided partition), the
+  mutual-reachability matrix in one blocked pass, then hdbscan's own ``mst_linkage_core`` and
+  ``label``.
+
+Both sort the edges with numpy's ``argsort`` as hdbscan does, so ties are broken as hdbscan breaks
+them. ``H2G_HDBSCAN_CORE=0`` in the environment forces the numpy path. Any other algorithm
+(``"best"``, ``"prims_kdtree"``, ...) runs ``hdbscan.HDBSCAN`` itself.
+
+    tree = fit_tree(x, min_cluster_size=30, algorithm="generic")   # x: [S, D] float64
+    labels = select(tree, eps=0.1)                                  # int [S], -1 = noise
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+_CORE: object | None = None
+_TRIED = False
+
+
+def native_core():
+    """The compiled module, or None when it is not built (or disabled by ``H2G_HDBSCAN_CORE=0``)."""
+    global _CORE, _TRIED
+    if os.environ.get("H2G_HDBSCAN_CORE", "1") == "0":
+        return None
+    if not _TRIED:
+        _TRIED = True
+        try:
+            from h2g_points.utils import _hdbscan_core
+        except ImportError:
+            _hdbscan_core = None
+        _CORE = _hdbscan_core
+    return _CORE
+
+
+@dataclass
+class ClusterTree:
+    """HDBSCAN's condensed tree of S points and its cluster stabilities (independent of epsilon)."""
+
+    condensed: np.ndarray
+    """hdbscan's condensed tree (structured array: parent, child, lambda_val, child_size)."""
+    stability: dict
+
+    @property
+    def splits(self) -> bool:
+        """False when no cluster of at least min_cluster_size points ever splits off (all noise)."""
+        return bool((self.condensed["child_size"] > 1).any())
+
+
+class Workspace:
+    """A reusable n x n float64 buffer, so that repeated fits do not page-fault a fresh matrix each
+    time. One per thread."""
+
+    def __init__(self) -> None:
+        self._buf = np.empty(0, np.float64)
+
+    def matrix(self, n: int) -> np.ndarray:
+        if self._buf.size < n * n:
+            self._buf = np.empty(n * n, np.float64)
+        return self._buf[: n * n].reshape(n, n)
+
+
+def _block_rows(n: int) -> int:
+    return max(8, (1 << 16) // max(1, n))  # ~512 KiB of float64 per block
+
+
+def generic_single_linkage(
+    x: np.ndarray, min_samples: int, workspace: Workspace | None = None, backend: str = "auto"
+) -> np.ndarray:
+    """hdbscan's single-linkage tree of ``x`` [S, D] for ``algorithm="generic"``, bit for bit.
+
+    Returns float64 [S - 1, 4] (left, right, distance, size), as ``HDBSCAN(...)._single_linkage_tree``.
+    backend: ``"native"``, ``"numpy"`` or ``"auto"`` (native when built).
+    """
+    if backend not in ("auto", "native", "numpy"):
+        raise ValueError(
+            f"generic_single_linkage: backend expected 'auto', 'native' or 'numpy', got {backend!r}"
+        )
+    core = native_core() if backend != "numpy" else None
+    if backend == "native" and core is None:
+        raise RuntimeError("h2g_points.utils._hdbscan_core is not built (or H2G_HDBSCAN_CORE=0)")
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    n = x.shape[0]
+    if n < 2:
+        raise ValueError(f"generic_single_linkage: expected at least 2 points, got {n}")
+    k = max(1, min(n - 1, int(min_samples)))  # hdbscan.hdbscan() and mutual_reachability() clamp so
+    g = (workspace or Workspace()).matrix(n)
+    np.matmul(x, x.T, out=g)  # the product sklearn's euclidean_distances takes (symmetric: syrk)
+    sq = np.einsum("ij,ij->i", x, x)  # sklearn's row_norms(squared=True)
+    if core is not None:
+        mst = core.mst(g, sq, k)
+        mst = mst[np.argsort(mst.T[2]), :]  # as hdbscan's _hdbscan_generic sorts (same kind, same ties)
+        return core.label(mst)
+    return _numpy_single_linkage(g, sq, k)
+
+
+def _numpy_single_linkage(g: np.ndarray, sq: np.ndarray, k: int) -> np.ndarray:
+    """The numpy path of :func:`generic_single_linkage` from the Gram matrix ``g`` (overwritten)."""
+    from hdbscan._hdbscan_linkage import label, mst_linkage_core
+
+    n = g.shape[0]
+    # sklearn: d2[i, j] = ((-2 g[i, j]) + sq[i]) + sq[j], clipped at 0, diagonal 0, then sqrt.
+    # Column j of it is row j of ((-2 g) + sq[None, :]) + sq[:, None] (g is symmetric); its k-th
+    # smallest (diagonal as -inf, i.e. 0 after clipping) is the squared core distance: clipping and
+    # sqrt are monotone, so they commute with the order statistic.
+    step = _block_rows(n)
+    core2 = np.empty(n)
+    tmp = np.empty((min(step, n), n))
+    for r0 in range(0, n, step):
+        r1 = min(n, r0 + step)
+        t = tmp[: r1 - r0]
+        np.multiply(g[r0:r1], -2.0, out=t)
+        t += sq[None, :]
+        t += sq[r0:r1, None]
+        t[np.arange(r1 - r0), np.arange(r0, r1)] = -np.inf
+        core2[r0:r1] = np.partition(t, k, axis=1)[:, k]
+    np.maximum(core2, 0.0, out=core2)
+    core = np.sqrt(core2)
+    # mutual reachability max(d[i, j], core[i], core[j]) = sqrt(max(d2[i, j], core2[i], core2[j]))
+    # (sqrt is monotone, so it commutes with max), in place of g, row block by row block
+    for r0 in range(0, n, step):
+        r1 = min(n, r0 + step)
+        b = g[r0:r1]
+        b *= -2.0
+        b += sq[r0:r1, None]
+        b += sq[None, :]
+        np.maximum(b, core2[None, :], out=b)
+        np.maximum(b, core2[r0:r1, None], out=b)
+        np.sqrt(b, out=b)
+        b[np.arange(r1 - r0), np.arange(r0, r1)] = core[r0:r1]  # hdbscan: max(0, core, core)
+    mst = mst_linkage_core(g)
+    mst = mst[np.argsort(mst.T[2]), :]  # as hdbscan's _hdbscan_generic sorts (same kind, same ties)
+    return label(mst)
+
+
+def fit_tree(
+    x: np.ndarray,
+    min_cluster_size: int,
+    min_samples: int | None = None,
+    *,
+    algorithm: str = "best",
+    workspace: Workspace | None = None,
+    backend: str = "auto",
+) -> ClusterTree:
+    """HDBSCAN's condensed tree and stabilities of ``x`` [S, D] (independent of epsilon).
+
+    ``algorithm`` as ``hdbscan.HDBSCAN``'s; ``"generic"`` runs :func:`generic_single_linkage` (with
+    ``backend``).
+    """
+    from hdbscan._hdbscan_tree import compute_stability
+
+    min_samples = min_cluster_size if min_samples is None else int(min_samples)
+    if algorithm == "generic":
+        slt = generic_single_linkage(x, min_samples, workspace, backend)
+    else:
+        import hdbscan
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # hdbscan/sklearn version chatter
+            model = hdbscan.HDBSCAN(
+                min_cluster_size=min_cluster_size,
+                min_samples=min_samples,
+                algorithm=algorithm,
+                core_dist_n_jobs=1,
+            ).fit(x)
+        slt = model._single_linkage_tree
+    condensed = condense(slt, int(min_cluster_size), backend)
+    return ClusterTree(condensed, compute_stability(condensed))
+
+
+CONDENSED_DTYPE = np.dtype(
+    [("parent", np.intp), ("child", np.intp), ("lambda_val", float), ("child_size", np.intp)]
+)
+
+
+def condense(single_linkage_tree: np.ndarray, min_cluster_size: int, backend: str = "auto") -> np.ndarray:
+    """hdbscan's ``condense_tree`` (the compiled core's copy of it when built: the same rows in the
+    same order, without the GIL)."""
+    from hdbscan._hdbscan_tree import condense_tree
+
+    core = native_core() if backend != "numpy" else None
+    slt = np.ascontiguousarray(single_linkage_tree, dtype=np.float64)
+    if core is None or not hasattr(core, "condense_tree") or slt.shape[0] == 0:
+        return condense_tree(slt, int(min_cluster_size))
+    parent, child, lam, size = core.condense_tree(slt, int(min_cluster_size))
+    out = np.empty(parent.shape[0], dtype=CONDENSED_DTYPE)
+    out["parent"], out["child"], out["lambda_val"], out["child_size"] = parent, child, lam, size
+    return out
+
+
+def select(
+    tree: ClusterTree, eps: float, method: str = "eom", allow_single_cluster: bool = False
+) -> np.ndarray:
+    """Flat HDBSCAN labels (int [S], -1 noise) of a fitted tree at cluster-selection epsilon ``eps``.
+
+    Same as ``hdbscan.HDBSCAN(cluster_selection_epsilon=eps, cluster_selection_method=method,
+    allow_single_cluster=...).fit(x).labels_``.
+    """
+    from hdbscan._hdbscan_tree import get_clusters
+
+    labels, _, _ = get_clusters(
+        tree.condensed,
+        dict(tree.stability),  # get_clusters overwrites stabilities in place
+        method,
+        bool(allow_single_cluster),
+        False,
+        float(eps),
+        0,
+        float("inf"),
+    )
+    return np.asarray(labels)
