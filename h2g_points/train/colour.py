@@ -23,42 +23,11 @@ import torch.nn.functional as F
 from h2g_points.layout import WorkDir
 from h2g_points.splats import Splats
 from h2g_points.train.checkpoint import load_checkpoint, save_checkpoint
+from h2g_points.train.ssim import gaussian_window, ssim
 from h2g_points.train.views import camera_tensors, scaled_size, view_image
 from h2g_points.utils.progress import progress
 
 _PARAMS = ("means", "quats", "log_scales", "logit_opacities", "color_logits")
-
-
-def _gaussian_window(size: int = 11, sigma: float = 1.5, dtype=torch.float32) -> torch.Tensor:
-    """The 1-D Gaussian of SSIM's 11x11 window (the 2-D window is its outer product)."""
-    x = torch.arange(size, dtype=dtype) - (size - 1) / 2
-    g = torch.exp(-(x**2) / (2 * sigma**2))
-    return g / g.sum()
-
-
-def _blur(x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-    """Separable Gaussian filter of ``x [1, C, H, W]`` with zero padding (same as the 2-D window)."""
-    c, k = x.shape[1], g.numel()
-    pad = k // 2
-    x = F.conv2d(x, g.view(1, 1, 1, k).expand(c, 1, 1, k), padding=(0, pad), groups=c)
-    return F.conv2d(x, g.view(1, 1, k, 1).expand(c, 1, k, 1), padding=(pad, 0), groups=c)
-
-
-def ssim(a: torch.Tensor, b: torch.Tensor, window: torch.Tensor | None = None) -> torch.Tensor:
-    """Mean SSIM of two images ``[H, W, C]`` in [0, 1] (11x11 Gaussian window, sigma 1.5)."""
-    g = window if window is not None else _gaussian_window(dtype=a.dtype)
-    x = a.permute(2, 0, 1)[None]
-    y = b.permute(2, 0, 1)[None]
-    # the five filtered maps in one batched call: mu_x, mu_y, E[x^2], E[y^2], E[xy]
-    stats = _blur(torch.cat([x, y, x * x, y * y, x * y], dim=1), g)
-    c = x.shape[1]
-    mu_x, mu_y, exx, eyy, exy = stats.split(c, dim=1)
-    sxx = exx - mu_x**2
-    syy = eyy - mu_y**2
-    sxy = exy - mu_x * mu_y
-    c1, c2 = 0.01**2, 0.03**2
-    s = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x**2 + mu_y**2 + c1) * (sxx + syy + c2))
-    return s.mean()
 
 
 def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -100,7 +69,7 @@ class ColourTrainer:
             state=None,
         )
         self._reset_stats()
-        self._window = _gaussian_window()
+        self._window = gaussian_window()
         self._cache: dict = {}
 
     # -- parameters and optimiser ----------------------------------------------------------------
