@@ -145,6 +145,25 @@ def test_lifted_features_are_the_weighted_mean_of_the_supervised_rays(trained):
     assert len(feats["pair_views"]) == len(scene.train_views)
 
 
+@pytest.mark.parametrize("span", [1 << 22, 64, 7])
+def test_leaf_pairs_match_unique(span):
+    """The lift's (splat, leaf) pairs by counting (in ranges of keys when ``span`` is small) equal
+    np.unique and a bincount in the same summation order, padding ids excluded."""
+    from h2g_points.train.lift import _leaf_pairs
+
+    rng = np.random.default_rng(4)
+    ids = rng.integers(-1, 40, size=(300, 5))
+    w = rng.random((300, 5)).astype(np.float32)
+    leaf = rng.integers(0, 6, size=300)
+    ok = ids >= 0
+    n_leaf = int(leaf.max()) + 1
+    key, inv = np.unique(ids[ok] * n_leaf + np.broadcast_to(leaf[:, None], ids.shape)[ok], return_inverse=True)
+    tot = np.bincount(inv, weights=w[ok].astype(np.float64), minlength=key.size)
+    s, lf, t = _leaf_pairs(torch.from_numpy(ids), torch.from_numpy(w), torch.from_numpy(leaf), span=span)
+    assert np.array_equal(s, key // n_leaf) and np.array_equal(lf, key % n_leaf)
+    assert np.array_equal(t, tot)
+
+
 def test_resume_equals_uninterrupted(tiny_scene, tmp_path):
     from h2g_points.splats import Splats
     from h2g_points.train.grouping import train_grouping

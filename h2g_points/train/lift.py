@@ -48,6 +48,7 @@ class LiftedFeatures:
 def lift_to_splats(field, splats, scene, work, cfg, chunk: int = 1 << 16) -> LiftedFeatures:
     """Lift the trained field's ray features onto the splats (see the module docstring)."""
     from h2g_points.supervision import load_supervision
+    from h2g_points.train._kernels import scatter_rows
     from h2g_points.train.field import normalise_weights
     from h2g_points.train.views import render_topk
     from h2g_points.utils.progress import progress
@@ -76,11 +77,10 @@ def lift_to_splats(field, splats, scene, work, cfg, chunk: int = 1 << 16) -> Lif
         for lo in range(0, ids.shape[0], chunk):
             i, wi = ids[lo : lo + chunk], w[lo : lo + chunk]
             h = F.embedding_bag(i.clamp_min(0), u, per_sample_weights=wi.to(u.dtype), mode="sum").double()
-            for k in range(i.shape[1]):
-                ok = i[:, k] >= 0
-                idx, wk = i[ok, k], wi[ok, k].double()
-                weight.index_add_(0, idx, wk)
-                acc.index_add_(0, idx, h[ok] * wk.unsqueeze(1))
+            # acc[i] += w_ri h_r and weight[i] += w_ri over every (ray, contributor); padding -> row n
+            local, w64 = torch.where(i >= 0, i, n), wi.double()
+            acc += scatter_rows(h, local, w64, n)
+            weight += scatter_rows(h.new_ones(h.shape[0], 1), local, w64, n)[:, 0]
     seen = weight > 0
     h_lift = u.clone()
     h_lift[seen] = (acc[seen] / weight[seen].unsqueeze(1)).to(u.dtype)
@@ -102,14 +102,30 @@ def lift_to_splats(field, splats, scene, work, cfg, chunk: int = 1 << 16) -> Lif
     )
 
 
-def _leaf_pairs(ids: torch.Tensor, w: torch.Tensor, leaf: torch.Tensor):
+def _leaf_pairs(ids: torch.Tensor, w: torch.Tensor, leaf: torch.Tensor, span: int = 1 << 22):
     """(splat, leaf, summed weight) over the distinct pairs of rays ``ids [P, K]``, ``w [P, K]``
-    (normalised) and their leaf labels ``leaf [P]``."""
-    ok = ids >= 0
-    s = ids[ok].numpy().astype(np.int64)
-    lf = leaf.unsqueeze(1).expand_as(ids)[ok].numpy().astype(np.int64)
-    wt = w[ok].numpy().astype(np.float64)
-    n_leaf = int(lf.max()) + 1 if lf.size else 1
-    key, inv = np.unique(s * n_leaf + lf, return_inverse=True)
-    tot = np.bincount(inv, weights=wt, minlength=key.size)
-    return key // n_leaf, key % n_leaf, tot
+    (normalised) and their leaf labels ``leaf [P]``, in ascending (splat, leaf) order."""
+    ids_np = ids.numpy()
+    if ids_np.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+    lf = leaf.numpy().astype(np.int64)
+    n_leaf = int(lf.max()) + 1
+    top = (int(ids_np.max()) + 1) * n_leaf  # keys s * n_leaf + leaf are < top; padding gets key top
+    key = np.where(ids_np >= 0, ids_np.astype(np.int64) * n_leaf + lf[:, None], top).reshape(-1)
+    wt = w.numpy().astype(np.float64).reshape(-1)
+    # the distinct keys in ascending order and their summed weights, by counts over ranges of keys
+    # (what np.unique with return_inverse and a bincount give, in the same summation order, in
+    # O(entries) instead of a sort)
+    keys, tots = [], []
+    for base in range(0, top, span):
+        size = min(span, top - base)
+        if top <= span:
+            kp, wp = key, wt
+        else:
+            part = (key >= base) & (key < base + size)
+            kp, wp = key[part] - base, wt[part]
+        there = np.flatnonzero(np.bincount(kp, minlength=size + 1)[:size])
+        keys.append(there + base)
+        tots.append(np.bincount(kp, weights=wp, minlength=size + 1)[there])
+    key = np.concatenate(keys)
+    return key // n_leaf, key % n_leaf, np.concatenate(tots)
