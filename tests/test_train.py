@@ -157,7 +157,9 @@ def test_leaf_pairs_match_unique(span):
     leaf = rng.integers(0, 6, size=300)
     ok = ids >= 0
     n_leaf = int(leaf.max()) + 1
-    key, inv = np.unique(ids[ok] * n_leaf + np.broadcast_to(leaf[:, None], ids.shape)[ok], return_inverse=True)
+    key, inv = np.unique(
+        ids[ok] * n_leaf + np.broadcast_to(leaf[:, None], ids.shape)[ok], return_inverse=True
+    )
     tot = np.bincount(inv, weights=w[ok].astype(np.float64), minlength=key.size)
     s, lf, t = _leaf_pairs(torch.from_numpy(ids), torch.from_numpy(w), torch.from_numpy(leaf), span=span)
     assert np.array_equal(s, key // n_leaf) and np.array_equal(lf, key % n_leaf)
