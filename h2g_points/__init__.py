@@ -4,7 +4,11 @@ The package imports without its optional extras (``viewer``: open3d, ``models``:
 features that need them raise one clear error naming the extra to install.
 """
 
-from importlib.metadata import PackageNotFoundError, version
+from h2g_points._openmp import set_openmp_defaults
+
+set_openmp_defaults()  # before anything loads torch and its OpenMP runtime (h2g_points.utils.threads)
+
+from importlib.metadata import PackageNotFoundError, version  # noqa: E402
 
 try:
     __version__ = version("h2g-points")

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+import h2g_points  # noqa: F401  (its OpenMP defaults, before any test module imports torch)
+
 os.environ.setdefault("H2G_PROGRESS", "0")
 
 REPO = Path(__file__).resolve().parent.parent

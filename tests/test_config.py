@@ -129,15 +129,88 @@ def test_num_threads_applies_from_python_too():
     import torch
 
     from h2g_points.config import apply_num_threads
+    from h2g_points.utils.threads import available_cores
 
     before = torch.get_num_threads()
     try:
-        apply_num_threads(load_config(overrides=["num_threads=1"]))
+        assert apply_num_threads(load_config(overrides=["num_threads=1"])) == 1
         assert torch.get_num_threads() == 1
-        apply_num_threads(load_config())  # 0 keeps what is set
-        assert torch.get_num_threads() == 1
+        n = apply_num_threads(load_config())  # 0: from the cores other processes leave free
+        assert 1 <= n <= available_cores() and torch.get_num_threads() == n
     finally:
         torch.set_num_threads(before)
+
+
+def test_auto_threads_follow_the_free_cores(monkeypatch):
+    """num_threads=0 takes as many threads as cores are free of other work, at least one; the governor
+    re-checks on its interval and only when the count is automatic."""
+    import torch
+
+    from h2g_points.utils import threads
+
+    monkeypatch.setattr(threads, "available_cores", lambda: 4)
+    for free, want in ((4.0, 4), (3.4, 3), (0.7, 1), (0.0, 1), (6.0, 4)):
+        monkeypatch.setattr(threads, "free_cores", lambda f=free: f)
+        assert threads.auto_threads() == want
+    before = torch.get_num_threads()
+    try:
+        monkeypatch.setattr(threads, "free_cores", lambda: 1.2)
+        gov = threads.ThreadGovernor(load_config(), interval=0.0)
+        torch.set_num_threads(2)
+        gov.tick()
+        assert torch.get_num_threads() == 1 and gov.changes == 1
+        fixed = threads.ThreadGovernor(load_config(overrides=["num_threads=2"]), interval=0.0)
+        torch.set_num_threads(2)
+        fixed.tick()
+        assert torch.get_num_threads() == 2 and fixed.changes == 0
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_free_cores_sees_a_busy_process():
+    """A process spinning on one core is 'other work': the free cores drop by about one."""
+    import subprocess
+    import sys
+
+    from h2g_points.utils import threads
+
+    if threads._proc_stat_busy() is None:
+        pytest.skip("no /proc/stat")
+    threads.free_cores()  # opens the window
+    spin = subprocess.Popen(
+        [sys.executable, "-c", "import time\nt = time.time()\nwhile time.time() - t < 3: pass"]
+    )
+    try:
+        import time
+
+        time.sleep(0.5)
+        threads.free_cores()  # the window starts with the spinner running
+        time.sleep(1.5)
+        free = threads.free_cores()
+    finally:
+        spin.kill()
+        spin.wait()
+    assert free <= threads.available_cores() - 0.8
+
+
+def test_openmp_defaults_are_set_unless_the_user_chose():
+    import os
+
+    from h2g_points._openmp import OPENMP_DEFAULTS, set_openmp_defaults
+
+    env = dict(os.environ)
+    try:
+        for key in (*OPENMP_DEFAULTS, "OMP_WAIT_POLICY"):
+            os.environ.pop(key, None)
+        set_openmp_defaults()
+        assert all(os.environ[k] == v for k, v in OPENMP_DEFAULTS.items())
+        os.environ.pop("GOMP_SPINCOUNT")
+        os.environ["OMP_WAIT_POLICY"] = "ACTIVE"
+        set_openmp_defaults()
+        assert "GOMP_SPINCOUNT" not in os.environ
+    finally:
+        os.environ.clear()
+        os.environ.update(env)
 
 
 def test_choice_fields_list_their_choices_in_one_line():

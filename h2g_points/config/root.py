@@ -18,7 +18,9 @@ class Config:
     seed: int = 0
     """Seed of every random choice (ray sampling, initialisation, damage of oracle proposals)."""
     num_threads: int = 0
-    """Threads for torch and the C++ core; 0 keeps the library defaults (all cores)."""
+    """Threads for torch and the C++ cores; 0: as many as other processes leave cores free (all on an
+    idle machine), re-checked at every stage and every few seconds of training; N fixes the count
+    (and so the rounding of parallel sums: runs repeat bit for bit)."""
     scene: SceneConfig = field(default_factory=SceneConfig)
     supervision: SupervisionConfig = field(default_factory=SupervisionConfig)
     colour: ColourConfig = field(default_factory=ColourConfig)

@@ -12,7 +12,8 @@ raw buffers, OpenMP, no torch); ``_torch_impl`` is the pure-torch reference, the
 (``backend="torch"``). What is computed (projection, tiles, cut-offs) is described in ``_torch_impl``.
 
 The C++ core uses ``torch.get_num_threads()`` OpenMP threads. When the cores are busy with other work,
-``torch.set_num_threads(1)`` is faster: every parallel region then waits for the descheduled thread.
+fewer threads are faster: every parallel region waits for a descheduled thread (the pipeline's
+``num_threads: 0`` picks the count from the free cores, :mod:`h2g_points.utils.threads`).
 Memory: the backward keeps one [N, C] gradient buffer per extra thread.
 """
 

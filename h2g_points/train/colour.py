@@ -26,6 +26,7 @@ from h2g_points.train.checkpoint import load_checkpoint, save_checkpoint
 from h2g_points.train.ssim import gaussian_window, ssim
 from h2g_points.train.views import camera_tensors, scaled_size, view_image
 from h2g_points.utils.progress import progress
+from h2g_points.utils.threads import ThreadGovernor
 
 _PARAMS = ("means", "quats", "log_scales", "logit_opacities", "color_logits")
 
@@ -298,7 +299,9 @@ class ColourTrainer:
         bar = progress(total=c.iterations, initial=self.iteration, desc="colour", unit="it")
         t0 = time.perf_counter()
         start = self.iteration
+        governor = ThreadGovernor(self.cfg)
         while self.iteration < end:
+            governor.tick()
             info = self.step()
             if self.iteration % 10 == 0:
                 bar.set_postfix(loss=f"{info['loss']:.4f}", splats=info["splats"], refresh=False)

@@ -35,6 +35,7 @@ from h2g_points.train.checkpoint import load_checkpoint, save_checkpoint
 from h2g_points.train.field import GroupingField, normalise_weights
 from h2g_points.train.optim import RowSparseAdam, lr_at
 from h2g_points.utils.progress import progress
+from h2g_points.utils.threads import ThreadGovernor
 
 
 @dataclass
@@ -259,7 +260,9 @@ class GroupingTrainer:
         t0 = time.perf_counter()
         start_iter = self.iteration
         log: dict = {}
+        governor = ThreadGovernor(self.cfg)
         while self.iteration < end:
+            governor.tick()
             log = self.step()
             if self.iteration % 10 == 0 or self.iteration == end:
                 bar.set_postfix(
