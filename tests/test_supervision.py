@@ -116,6 +116,13 @@ def test_folder_reads_sam_json_npz_and_png_stacks(tmp_path):
     check_folder_names(tmp_path, ["a", "b", "c"], "supervision.proposals_path")
     with pytest.raises(InputError, match=r"b\.npz: masks are 40x30 \(WxH\), expected the image's 80x60"):
         read_folder_masks(tmp_path, "b", (60, 80))
+    # masks at the photo's size for a view resized smaller (scene.max_side, scene.work_side): nearest
+    half = read_folder_masks(tmp_path, "b", (15, 20))
+    np.testing.assert_array_equal(
+        half, [cv2.resize(x.astype(np.uint8), (20, 15), interpolation=cv2.INTER_NEAREST) > 0 for x in m]
+    )
+    with pytest.raises(InputError, match=r"b\.npz: masks are 40x30 \(WxH\), expected the image's 20x20"):
+        read_folder_masks(tmp_path, "b", (20, 20))
     with pytest.raises(InputError, match=r"a\.json: record 0 is 40x30"):
         read_folder_masks(tmp_path, "a", (60, 80))
     with pytest.raises(InputError, match="name no image of the scene"):

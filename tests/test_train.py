@@ -234,3 +234,37 @@ def test_grouping_without_colour_stage_is_a_clear_error(tiny_scene, tmp_path):
     scene, _, cfg = tiny_scene
     with pytest.raises(InputError, match="no fitted splats"):
         train(scene, tmp_path / "empty", cfg, stage="grouping")
+
+
+def test_working_resolution_caps_the_training_stages(tmp_path, capfd):
+    """Views larger than scene.work_side are supervised and trained at the working size (one note says
+    so), the colour stage at image_scale of it; the scene's own size stays what export renders use."""
+    from h2g_points.scene import load_scene
+    from h2g_points.scene.resolution import load_working_scene, working_config
+    from h2g_points.scene.synth import make_synthetic_scene
+    from h2g_points.supervision import load_supervision
+    from h2g_points.supervision.pipeline import supervise_scene
+    from h2g_points.train.pipeline import train
+
+    scene_dir = tmp_path / "scene"
+    make_synthetic_scene(scene_dir, preset="tabletop", seed=5, views=6, size=(256, 192))
+    cfg = load_config(
+        overrides=[*TINY, "scene.work_side=128", "colour.iterations=20", "grouping.iterations=20"]
+    )
+    assert working_config(cfg.scene).max_side == 128
+    assert load_scene(scene_dir, cfg.scene).views[0].width == 256
+    work = tmp_path / "work"
+    supervise_scene(scene_dir, work, cfg)
+    note = capfd.readouterr().err
+    assert "views 256x192: supervision and training work at 128x96 (scene.work_side=128)" in note
+    assert "the colour stage at 64x48" in note and "export renders keep 256x192" in note
+    stems = [v.stem for v in load_working_scene(scene_dir, cfg.scene).views]
+    assert load_supervision(WorkDir(work).supervision_file(stems[0])).leaf_labels.shape == (96, 128)
+    reports = train(scene_dir, work, cfg, stage="all")
+    assert reports["grouping"]["iterations"] == 20
+    assert capfd.readouterr().err.count("supervision and training work at") <= 1  # once per process
+    # work_side 0 or larger than the views: nothing is resized, no note
+    for side in (0, 512):
+        c = load_config(overrides=[f"scene.work_side={side}"])
+        assert load_working_scene(scene_dir, c.scene).views[0].width == 256
+    assert "work at" not in capfd.readouterr().err

@@ -13,6 +13,12 @@ class SceneConfig:
     """Resize every view so that its longer side is at most this many pixels (0: keep)."""
     downscale: float = 1.0
     """Divide image sizes and intrinsics by this factor (applied before ``max_side``)."""
+    work_side: int = 1024
+    """The working resolution: supervision and both training stages see the views with their longer
+    side at most this many pixels (the colour stage then at ``colour.image_scale`` of it); export
+    renders and evaluation keep the views' size (after ``max_side``). 0: the views' size everywhere.
+    A 1440x1920 phone photo is worked on at 768x1024 (colour stage 384x512); the tumbler's 800x600
+    is not resized."""
     holdout_every: int = 8
     """Every N-th view (sorted by name; indices 0, N, 2N, ...) is held out for evaluation; 0 holds out none."""
     skip_missing: bool = False
@@ -38,6 +44,8 @@ class SceneConfig:
     def validate(self) -> None:
         if self.max_side < 0:
             raise InputError(f"config key 'scene.max_side': expected >= 0, got {self.max_side}")
+        if self.work_side < 0:
+            raise InputError(f"config key 'scene.work_side': expected >= 0, got {self.work_side}")
         if self.downscale <= 0:
             raise InputError(f"config key 'scene.downscale': expected > 0, got {self.downscale}")
         if self.holdout_every < 0 or self.holdout_every == 1:

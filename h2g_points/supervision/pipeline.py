@@ -135,7 +135,7 @@ def supervise_scene(scene_dir: str | os.PathLike, work_dir: str | os.PathLike, c
     """
     from h2g_points.config import apply_num_threads
     from h2g_points.layout import WorkDir
-    from h2g_points.scene import load_scene
+    from h2g_points.scene.resolution import load_working_scene
     from h2g_points.utils.progress import progress
 
     apply_num_threads(cfg)
@@ -144,7 +144,8 @@ def supervise_scene(scene_dir: str | os.PathLike, work_dir: str | os.PathLike, c
     scene_dir = Path(scene_dir)
     work = WorkDir(work_dir)
     work.bind_scene(scene_dir)
-    scene = load_scene(scene_dir, scene_cfg)
+    colour = getattr(cfg, "colour", None)
+    scene = load_working_scene(scene_dir, scene_cfg, colour.image_scale if colour is not None else None)
     views = scene.views if scfg.views == "all" else scene.train_views
     if not views:
         raise InputError(f"{scene_dir}: no views to supervise (supervision.views={scfg.views!r})")

@@ -264,7 +264,8 @@ def check_folder_names(folder: Path, stems: list[str], what: str) -> None:
 def read_folder_masks(folder: str | os.PathLike, stem: str, shape: tuple[int, int]) -> np.ndarray:
     """bool [M, H, W] masks of image ``stem`` from ``folder`` (formats: see the module docstring).
 
-    ``shape`` (H, W) is the image's size; masks of another size are an error naming the file.
+    ``shape`` (H, W) is the image's size; larger masks with its aspect ratio (made at the photo's size
+    for a resized view) are resized to it (nearest), other sizes are an error naming the file.
     """
     folder = Path(folder)
     path = folder_entry(folder, stem)
@@ -306,6 +307,12 @@ def read_folder_masks(folder: str | os.PathLike, stem: str, shape: tuple[int, in
         if len(shapes) > 1:
             raise InputError(f"{path}: PNG masks of different sizes {sorted(shapes)}; expected {W}x{H} each")
         masks = np.stack(out) if out else np.zeros((0, H, W), bool)
+    mh, mw = masks.shape[1:]
+    if mh > H and mw > W and abs(mh * W / mw - H) <= 1.0:
+        # larger, with the same aspect ratio: masks made at the photos' size for views made smaller by
+        # scene.max_side or the working resolution (scene.work_side), resized like labels (nearest)
+        small = [cv2.resize(m.astype(np.uint8), (W, H), interpolation=cv2.INTER_NEAREST) > 0 for m in masks]
+        masks = np.stack(small) if small else np.zeros((0, H, W), bool)
     if masks.shape[1:] != (H, W):
         raise InputError(
             f"{path}: masks are {masks.shape[2]}x{masks.shape[1]} (WxH), expected the image's {W}x{H}"

@@ -61,7 +61,8 @@ def train(scene_dir, work_dir, cfg, stage: str = "all", resume: bool = False) ->
     import torch
 
     from h2g_points.config import apply_num_threads, save_config
-    from h2g_points.scene import init_splats, load_scene
+    from h2g_points.scene import init_splats
+    from h2g_points.scene.resolution import load_working_scene
     from h2g_points.splats import Splats
     from h2g_points.train.colour import train_colour
     from h2g_points.train.grouping import train_grouping
@@ -70,7 +71,7 @@ def train(scene_dir, work_dir, cfg, stage: str = "all", resume: bool = False) ->
         raise InputError(f"--stage: expected all, colour or grouping, got {stage!r}")
     apply_num_threads(cfg)
     torch.manual_seed(cfg.seed)
-    scene = load_scene(scene_dir, cfg.scene)
+    scene = load_working_scene(scene_dir, cfg.scene, cfg.colour.image_scale)
     work = WorkDir(work_dir)
     work.bind_scene(scene_dir)
     save_config(cfg, work.config_file)

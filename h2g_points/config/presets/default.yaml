@@ -3,7 +3,7 @@
 # edit the dataclasses, then rerun the tool. Other presets override a few keys with `base: default`.
 seed: 0
 num_threads: 0
-scene: {max_side: 0, downscale: 1.0, holdout_every: 8, skip_missing: false, init_min_track_length: 2,
+scene: {max_side: 0, downscale: 1.0, work_side: 1024, holdout_every: 8, skip_missing: false, init_min_track_length: 2,
   init_max_error: 0.0, init_outlier_neighbors: 16, init_outlier_std: 3.0, init_opacity: 0.1, init_knn: 3,
   densify_to: 20000, max_splats: 0}
 supervision:
