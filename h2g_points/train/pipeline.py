@@ -88,6 +88,7 @@ def train(scene_dir, work_dir, cfg, stage: str = "all", resume: bool = False) ->
             metrics = getattr(trainer, "metrics", {})
             reports["colour"] = {
                 "seconds": time.perf_counter() - t0,
+                "loop_seconds": getattr(trainer, "elapsed", None),
                 "iterations": trainer.iteration,
                 "initial_splats": len(init),
                 "splats": int(trainer.params["means"].shape[0]),
