@@ -34,6 +34,7 @@ def vote_labels(ids: np.ndarray, weights: np.ndarray, labels: np.ndarray, chunk:
     ids2 = ids.reshape(-1, k)
     w2 = weights.reshape(-1, k)
     n_levels = labels.shape[1]
+    by_level = [np.ascontiguousarray(labels[:, lvl]) for lvl in range(n_levels)]  # contiguous gathers
     out = np.full((ids2.shape[0], n_levels), -1, np.int32)
     for lo in range(0, ids2.shape[0], chunk):
         i, w = ids2[lo : lo + chunk], w2[lo : lo + chunk]
@@ -41,7 +42,7 @@ def vote_labels(ids: np.ndarray, weights: np.ndarray, labels: np.ndarray, chunk:
         safe = np.where(eligible, i, 0)
         rows = np.arange(i.shape[0])
         for lvl in range(n_levels):
-            lab = np.where(eligible, labels[safe, lvl], -1)  # [P, K]
+            lab = np.where(eligible, by_level[lvl][safe], -1)  # [P, K]
             ok = lab >= 0
             wk = np.where(ok, w, 0.0)
             # The label of the first labelled contributor wins outright when it holds at least half of

@@ -17,7 +17,10 @@ def group_colors(ids: np.ndarray) -> np.ndarray:
     apart on the colour wheel; saturation and value alternate to separate ids whose hues come close.
     """
     ids = np.asarray(ids, np.int64)
-    if ids.size > 4096:  # label maps: colour the distinct ids once
+    if ids.size > 4096:  # label maps: colour each id of their range once, then look them up
+        lo, hi = int(ids.min()), int(ids.max())
+        if hi - lo < ids.size:
+            return group_colors(np.arange(lo, hi + 1))[ids - lo]
         uniq, inv = np.unique(ids, return_inverse=True)
         return group_colors(uniq)[inv.reshape(ids.shape)]
     h = (ids * GOLDEN + 0.11) % 1.0
