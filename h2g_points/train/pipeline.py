@@ -42,7 +42,8 @@ def train(scene_dir, work_dir, cfg, stage: str = "all", resume: bool | str = "au
     import torch
 
     from h2g_points.config import apply_num_threads, save_config
-    from h2g_points.scene import init_splats, load_scene
+    from h2g_points.scene import init_splats
+    from h2g_points.scene.resolution import load_working_scene
     from h2g_points.splats import Splats
     from h2g_points.train.colour import train_colour
     from h2g_points.train.grouping import train_grouping
@@ -61,7 +62,7 @@ def train(scene_dir, work_dir, cfg, stage: str = "all", resume: bool | str = "au
     mode = check_mode({True: "resume", False: "auto"}.get(resume, resume))
     apply_num_threads(cfg)
     torch.manual_seed(cfg.seed)
-    scene = load_scene(scene_dir, cfg.scene)
+    scene = load_working_scene(scene_dir, cfg.scene, cfg.colour.image_scale)
     check_train_views(scene, cfg)
     work = WorkDir(work_dir)
     check_writable(work.root, "work folder")
@@ -95,6 +96,7 @@ def train(scene_dir, work_dir, cfg, stage: str = "all", resume: bool | str = "au
             metrics = getattr(trainer, "metrics", {})
             reports["colour"] = {
                 "seconds": time.perf_counter() - t0,
+                "loop_seconds": getattr(trainer, "elapsed", None),
                 "iterations": trainer.iteration,
                 "initial_splats": len(init),
                 "splats": int(trainer.params["means"].shape[0]),
