@@ -1,7 +1,8 @@
 """The whole pipeline, the top floor of the package: it drives every stage, in the data's order.
 
-- :func:`run_all` (``h2g-points run SCENE --out OUT``): supervision, both training stages, export and
-  the per-view label renders into ``OUT`` (the work folder is ``OUT/work``).
+- :func:`run_all` (``h2g-points run SCENE --out OUT``): the colour stage, the supervision (which
+  sees the fitted splats' geometry), the grouping stage, export and the per-view label renders into
+  ``OUT`` (the work folder is ``OUT/work``).
 - :func:`run_demo` (``h2g-points demo [--out DIR] [--quick]``), the project's main job on an embedded
   default: a synthetic tabletop scene with a ground-truth hierarchy is generated (no weights, no
   network), then :func:`run_all` runs on it with the ``builtin`` proposals and descriptors, and the
@@ -25,7 +26,9 @@ from h2g_points.layout import OutDir, WorkDir
 
 
 def run_all(scene_dir, out_dir, cfg, resume: bool = False) -> dict:
-    """Supervision, both training stages, export and per-view renders into ``OUT`` (work: OUT/work)."""
+    """Colour stage, supervision, grouping stage, export and per-view renders into ``OUT`` (work:
+    OUT/work). The colour stage comes first so that the supervision can use the fitted splats'
+    depth, normals and 3D segments (``supervision.geometry``)."""
     from h2g_points.export.pipeline import export_work
     from h2g_points.export.renders import render_levels
     from h2g_points.supervision.pipeline import supervise_scene
@@ -36,11 +39,14 @@ def run_all(scene_dir, out_dir, cfg, resume: bool = False) -> dict:
     work = WorkDir(out.root / "work")
     timings = {}
     t0 = time.perf_counter()
+    reports = train(scene_dir, work.root, cfg, stage="colour", resume=resume)
+    timings["colour_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     supervise_scene(scene_dir, work.root, cfg)
     timings["supervise_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    reports = train(scene_dir, work.root, cfg, stage="all", resume=resume)
-    timings["train_s"] = time.perf_counter() - t0
+    reports.update(train(scene_dir, work.root, cfg, stage="grouping", resume=resume))
+    timings["grouping_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     export_work(work.root, out.root, cfg)
     timings["export_s"] = time.perf_counter() - t0

@@ -70,6 +70,49 @@ class SupervisionConfig:
     """'builtin' proposals: smallest proposal as a fraction of the image area."""
     builtin_max_area: float = 0.95
     """'builtin' proposals: larger regions (nearly the whole image) are not proposals."""
+    geometry: bool = True
+    """Use the colour stage's fitted splats (``WORK/colour/splats.npz``) when they exist: per-view depth
+    and normals, geometry in the region merging, 3D proposals and geometric descriptors (each switched
+    by the ``geometry_*`` keys below). ``h2g-points run`` fits the splats before the supervision; a
+    ``supervise`` without fitted splats falls back to the image-only cues and says so."""
+    geometry_edges: bool = True
+    """'builtin' proposals: depth jumps and normal creases join colour edges in the merging's boundary
+    criterion; superpixels are cut at depth jumps, and regions are not merged across one unless their
+    colours strongly agree (``geometry_jump_agree``)."""
+    geometry_proposals3d: bool = True
+    """Add the 3D proposals (support planes, clusters at ``geometry_radii``; h2g_points.supervision.
+    proposals3d) rendered into every view, to any proposal source."""
+    geometry_descriptors: bool = True
+    """Append the geometric block to the descriptors (mean normal, depth spread, 3D centroid and extent
+    of the leaf's back-projected pixels); with 'dino' / 'folder' descriptors the two are concatenated."""
+    geometry_normals: Literal["depth", "splats"] = "splats"
+    """Per-pixel normals from the rendered depth map ('depth') or the splats' shortest axes ('splats')."""
+    geometry_jump: float = 0.1
+    """A depth jump: the log depth changes by more than this within 3x3 pixels (a relative jump of ~10%)."""
+    geometry_jump_agree: float = 0.85
+    """Regions across a depth jump merge only when their colour histograms intersect by more than this."""
+    geometry_crease_deg: float = 30.0
+    """A normal crease of this angle costs as much as the strongest colour edge."""
+    geometry_depth_weight: float = 1.0
+    """Weight of the depth jumps in the boundary criterion (the colour edges weigh 1)."""
+    geometry_crease_weight: float = 1.0
+    """Weight of the normal creases in the boundary criterion."""
+    geometry_straddle: float = 0.8
+    """Image proposals are kept only when this fraction of their pixels with a 3D segment lies in one
+    top-level 3D segment (a support surface or a group at the largest radius); 0: keep all."""
+    geometry_descriptor_weight: float = 1.0
+    """Weight of the geometric descriptor block (colour 1, texture and position 0.6)."""
+    geometry_radii: list[float] = field(default_factory=lambda: [1.5, 2.0, 3.0])
+    """3D clusters: linking radii in units of the cloud's spacing (median distance to the 4th nearest
+    splat); one nested partition each."""
+    geometry_plane_tol: float = 1.0
+    """Support planes: inlier distance in spacings."""
+    geometry_plane_min_frac: float = 0.02
+    """Support planes of the whole cloud: the smallest plane as a fraction of the splats."""
+    geometry_inner_min_frac: float = 0.15
+    """Support surfaces inside a group (a table top): the smallest as a fraction of the group; 0: none."""
+    geometry_max_planes: int = 8
+    """Support planes of the whole cloud: at most this many."""
     containment: float = 0.8
     """A mask's parent is the smallest larger proposal containing more than this fraction of it."""
     closing_kernel: int = 5
@@ -124,5 +167,23 @@ class SupervisionConfig:
                 "0 <= min < max <= 1",
                 (self.builtin_min_area, self.builtin_max_area),
             )
+        for key in ("geometry_jump", "geometry_crease_deg", "geometry_plane_tol"):
+            if not getattr(self, key) > 0:
+                raise bad(key, "a positive number", getattr(self, key))
+        for key in ("geometry_depth_weight", "geometry_crease_weight", "geometry_descriptor_weight"):
+            if getattr(self, key) < 0:
+                raise bad(key, "a number >= 0", getattr(self, key))
+        for key in (
+            "geometry_jump_agree",
+            "geometry_straddle",
+            "geometry_plane_min_frac",
+            "geometry_inner_min_frac",
+        ):
+            if not 0.0 <= getattr(self, key) <= 1.0:
+                raise bad(key, "a number in [0, 1]", getattr(self, key))
+        if not self.geometry_radii or any(not r > 0 for r in self.geometry_radii):
+            raise bad("geometry_radii", "a non-empty list of positive numbers", self.geometry_radii)
+        if self.geometry_max_planes < 0:
+            raise bad("geometry_max_planes", "an integer >= 0", self.geometry_max_planes)
         if self.model_device not in ("cpu", "cuda", "auto") and not self.model_device.startswith("cuda:"):
             raise bad("model_device", "'cpu', 'cuda', 'cuda:N' or 'auto'", self.model_device)

@@ -120,10 +120,45 @@ def _resize_cells(props: ProposalSet, shape: tuple[int, int]) -> ProposalSet:
     return ProposalSet(cells.astype(np.int32), props.members)
 
 
+def add_geometry_proposals(props: ProposalSet, geometry, cfg) -> tuple[ProposalSet, dict]:
+    """The geometric steps on a view's proposals (at the processing size): image proposals that
+    straddle top-level 3D segments are dropped ('builtin' source, ``geometry_straddle``), then the
+    visible 3D segments are added (``geometry_proposals3d``). Returns the set and counts."""
+    from h2g_points.supervision.proposals3d import segment_masks, straddling, top_level_map
+
+    info = {"straddling_dropped": 0, "proposals3d": 0}
+    if geometry is None or not geometry.segments.shape[0]:
+        return props, info
+    h, w = props.shape
+    if cfg.proposals == "builtin" and cfg.geometry_straddle > 0 and props.n_masks:
+        top = top_level_map(geometry)
+        if top is not None:
+            if top.shape != (h, w):
+                top = cv2.resize(top, (w, h), interpolation=cv2.INTER_NEAREST)
+            drop = straddling(props, top, cfg.geometry_straddle)
+            if drop.any():
+                props = props.subset(~drop)
+            info["straddling_dropped"] = int(drop.sum())
+    if cfg.geometry_proposals3d:
+        extra = segment_masks(geometry, (h, w), cfg.builtin_min_area, cfg.builtin_max_area)
+        info["proposals3d"] = extra.n_masks
+        if extra.n_masks:
+            props = props.concat(extra) if props.n_masks else extra
+    return props, info
+
+
 def supervise_image(
-    image: np.ndarray, cfg, *, stem: str = "image", scene_dir: str | os.PathLike | None = None
+    image: np.ndarray,
+    cfg,
+    *,
+    stem: str = "image",
+    scene_dir: str | os.PathLike | None = None,
+    geometry=None,
 ) -> ImageSupervision:
-    """The supervision of one image (uint8 [H, W, 3] RGB); ``cfg`` is a SupervisionConfig."""
+    """The supervision of one image (uint8 [H, W, 3] RGB); ``cfg`` is a SupervisionConfig.
+
+    ``geometry``: the view's :class:`~h2g_points.supervision.geometry.ViewGeometry` rendered from the
+    fitted splats (None: image-only cues); its cues are used as the ``geometry_*`` keys say."""
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise InputError(f"image {stem}: expected uint8 [H, W, 3] RGB, got {image.dtype} {image.shape}")
@@ -136,11 +171,15 @@ def supervise_image(
     else:
         h, w, small = H, W, image
     src = small if cfg.proposals in ("builtin", "sam") else image  # precomputed masks: view size
-    props = _resize_cells(image_proposals(src, cfg, stem=stem, scene_dir=scene_dir), (h, w))
+    props = _resize_cells(
+        image_proposals(src, cfg, stem=stem, scene_dir=scene_dir, geometry=geometry), (h, w)
+    )
+    props, geo_info = add_geometry_proposals(props, geometry, cfg)
     t1 = time.perf_counter()
     leaves = build_leaves(props, cfg.containment, cfg.closing_kernel, cfg.min_leaf_area)
     t2 = time.perf_counter()
-    z = leaf_descriptors(small, leaves.labels, leaves.n_leaves, cfg, stem=stem)
+    geo_desc = geometry if getattr(cfg, "geometry_descriptors", False) else None
+    z = leaf_descriptors(small, leaves.labels, leaves.n_leaves, cfg, stem=stem, geometry=geo_desc)
     t3 = time.perf_counter()
     parents, heights = build_forest(leaves, z, cfg.tree_mode, cfg.flatten_gap)
     t4 = time.perf_counter()
@@ -156,6 +195,8 @@ def supervise_image(
         "nodes": int(parents.shape[0]),
         "trees": int(len(set(roots.tolist()))),
         "unlabeled": float((labels < 0).mean()),
+        "geometry": geometry is not None,
+        **geo_info,
         "seconds": {
             "proposals": t1 - t0,
             "leaves": t2 - t1,

@@ -59,11 +59,57 @@ def pool_feature_map(feat: np.ndarray, labels: np.ndarray, n_leaves: int) -> np.
     return l2_normalize(z).astype(np.float32)
 
 
-def builtin_descriptors(image: np.ndarray, labels: np.ndarray, n_leaves: int) -> np.ndarray:
-    """float32 [L, D] colour / texture / position statistics per leaf (see the module docstring)."""
+def geometry_statistics(labels: np.ndarray, n_leaves: int, geometry) -> np.ndarray:
+    """float64 [L, 10] raw geometric statistics of every leaf from the view's rendered geometry: mean
+    world normal (3), spread of log depth (1), 3D centroid (3) and extent (per-axis spread, 3) of the
+    leaf's back-projected pixels. Leaves without a rendered surface get the mean over the others."""
+    import cv2
+
+    h, w = geometry.shape
+    if labels.shape != (h, w):
+        labels = cv2.resize(labels.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST)
+    flat = labels.ravel()
+    ok = (flat >= 0) & geometry.valid.ravel()
+    idx = flat[ok].astype(np.int64)
+    cnt = np.bincount(idx, minlength=n_leaves).astype(np.float64)
+    n = np.maximum(cnt, 1.0)
+
+    def mean(x):
+        return np.bincount(idx, weights=np.asarray(x, np.float64).ravel()[ok], minlength=n_leaves) / n
+
+    cols = [mean(geometry.normals[..., c]) for c in range(3)]
+    logd = np.log(np.maximum(geometry.depth, 1e-12))
+    m = mean(logd)
+    cols.append(np.sqrt(np.maximum(mean(logd * logd) - m * m, 0.0)))
+    centre = [mean(geometry.points[..., c]) for c in range(3)]
+    cols += centre
+    for c in range(3):
+        p = geometry.points[..., c].astype(np.float64)
+        cols.append(np.sqrt(np.maximum(mean(p * p) - centre[c] ** 2, 0.0)))
+    X = np.stack(cols, axis=1)
+    seen = cnt > 0
+    if seen.any() and not seen.all():
+        X[~seen] = X[seen].mean(axis=0)
+    return X
+
+
+def _standardised(X: np.ndarray) -> np.ndarray:
+    """Columns centred and scaled over the image's leaves, the block divided by sqrt(columns)."""
+    X = X - X.mean(axis=0)
+    X = X / np.maximum(X.std(axis=0), 1e-6)
+    return X / np.sqrt(X.shape[1])
+
+
+def builtin_descriptors(
+    image: np.ndarray, labels: np.ndarray, n_leaves: int, geometry=None, geometry_weight: float = 1.0
+) -> np.ndarray:
+    """float32 [L, D] colour / texture / position statistics per leaf (see the module docstring);
+    with ``geometry`` (a ViewGeometry) a block of :func:`geometry_statistics` weighted
+    ``geometry_weight``."""
     H, W = labels.shape
     if n_leaves == 0:
         return np.zeros((0, 1), np.float32)
+    geo = geometry_statistics(labels, n_leaves, geometry) if geometry is not None else None
     if image.shape[:2] != (H, W):
         image = cv2.resize(image, (W, H), interpolation=cv2.INTER_AREA)
     f = max(H, W) // _DESCRIPTOR_SIDE
@@ -103,11 +149,10 @@ def builtin_descriptors(image: np.ndarray, labels: np.ndarray, n_leaves: int) ->
         m = mean(q)
         feats["position"] += [m, np.sqrt(np.maximum(mean(q * q) - m * m, 0.0))]
     blocks = []
-    for name, cols in feats.items():
-        X = np.stack(cols, axis=1)
-        X = X - X.mean(axis=0)  # standardised over this image's leaves
-        X = X / np.maximum(X.std(axis=0), 1e-6)
-        blocks.append(_BLOCK_WEIGHTS[name] * X / np.sqrt(X.shape[1]))
+    for name, cols in feats.items():  # standardised over this image's leaves
+        blocks.append(_BLOCK_WEIGHTS[name] * _standardised(np.stack(cols, axis=1)))
+    if geo is not None:
+        blocks.append(geometry_weight * _standardised(geo))
     return l2_normalize(np.concatenate(blocks, axis=1)).astype(np.float32)
 
 
@@ -189,16 +234,28 @@ def dino_feature_map(image: np.ndarray, cfg) -> np.ndarray:
     return tokens.reshape(gh, gw, -1).float().cpu().numpy()
 
 
-def leaf_descriptors(image: np.ndarray, labels: np.ndarray, n_leaves: int, cfg, *, stem: str) -> np.ndarray:
-    """float32 [L, D] l2-normalised descriptor of every leaf from the configured source."""
+def leaf_descriptors(
+    image: np.ndarray, labels: np.ndarray, n_leaves: int, cfg, *, stem: str, geometry=None
+) -> np.ndarray:
+    """float32 [L, D] l2-normalised descriptor of every leaf from the configured source.
+
+    ``geometry`` (a ViewGeometry, when ``supervision.geometry_descriptors`` is on): the geometric
+    block joins the builtin descriptor's blocks, or is concatenated to the DINO / folder descriptor
+    (weight ``geometry_descriptor_weight`` against the unit-norm model features)."""
+    gw = float(getattr(cfg, "geometry_descriptor_weight", 1.0))
     if cfg.descriptors == "builtin":
-        return builtin_descriptors(image, labels, n_leaves)
+        return builtin_descriptors(image, labels, n_leaves, geometry, gw)
     if cfg.descriptors == "dino":
-        return pool_feature_map(dino_feature_map(image, cfg), labels, n_leaves)
-    if cfg.descriptors == "folder":
+        z = pool_feature_map(dino_feature_map(image, cfg), labels, n_leaves)
+    elif cfg.descriptors == "folder":
         if not cfg.descriptors_path:
             raise InputError(
                 "config key 'supervision.descriptors_path': expected a folder of feature maps for descriptors='folder', got ''"
             )
-        return pool_feature_map(read_feature_map(cfg.descriptors_path, stem), labels, n_leaves)
-    raise InputError(f"config key 'supervision.descriptors': unknown source {cfg.descriptors!r}")
+        z = pool_feature_map(read_feature_map(cfg.descriptors_path, stem), labels, n_leaves)
+    else:
+        raise InputError(f"config key 'supervision.descriptors': unknown source {cfg.descriptors!r}")
+    if geometry is None or n_leaves == 0:
+        return z
+    g = _standardised(geometry_statistics(labels, n_leaves, geometry))
+    return l2_normalize(np.concatenate([z.astype(np.float64), gw * g], axis=1)).astype(np.float32)

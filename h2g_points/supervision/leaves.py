@@ -48,6 +48,39 @@ class ProposalSet:
             out[m][inside] = self.members[m][self.cells[inside]]
         return out
 
+    def concat(self, other: ProposalSet) -> ProposalSet:
+        """The masks of ``self`` then those of ``other`` (same image size) in one set."""
+        if other.shape != self.shape:
+            raise InputError(f"proposals: cannot join masks of size {other.shape} to {self.shape}")
+        a = self.cells.ravel().astype(np.int64)
+        b = other.cells.ravel().astype(np.int64)
+        cb = other.members.shape[1] + 1
+        uk, inv = np.unique((a + 1) * cb + (b + 1), return_inverse=True)
+        ua, ub = uk // cb - 1, uk % cb - 1
+        Ma, Mb = self.n_masks, other.n_masks
+        members = np.zeros((Ma + Mb, uk.size), dtype=bool)
+        members[:Ma, ua >= 0] = self.members[:, ua[ua >= 0]]
+        members[Ma:, ub >= 0] = other.members[:, ub[ub >= 0]]
+        cells = inv.reshape(-1).astype(np.int64)
+        empty = ~members.any(axis=0)
+        if empty.any():
+            remap = np.cumsum(~empty) - 1
+            remap[empty] = -1
+            cells = remap[cells]
+            members = members[:, ~empty]
+        return ProposalSet(cells.reshape(self.shape).astype(np.int32), members)
+
+    def subset(self, keep: np.ndarray) -> ProposalSet:
+        """Only the masks ``keep`` (bool [M] or indices); cells no mask covers any more become -1."""
+        members = self.members[keep]
+        covered = members.any(axis=0)
+        remap = np.cumsum(covered) - 1
+        remap[~covered] = -1
+        cells = (
+            np.where(self.cells >= 0, remap[np.maximum(self.cells, 0)], -1) if covered.size else self.cells
+        )
+        return ProposalSet(np.asarray(cells, np.int32), members[:, covered])
+
     @classmethod
     def from_masks(cls, masks: np.ndarray) -> ProposalSet:
         """Cells of a dense stack ``masks`` bool [M, H, W] (pixels with the same set of masks)."""

@@ -4,7 +4,15 @@ and its worker processes. One image's supervision is built in :mod:`.build`, sto
 
 A file is reused when its ``settings_hash`` matches (config section ``supervision`` without
 ``workers``/``preview``, the view's name and size, the image file's size and time, the precomputed
-masks' / features' files, the code version); otherwise it is recomputed.
+masks' / features' files, the cues it used, the code version); otherwise it is recomputed.
+
+**Cues.** With ``supervision.geometry`` on and the colour stage's splats in the work folder
+(``WORK/colour/splats.npz``), every view's depth, normals and visible 3D segments are rendered from
+them (:mod:`.geometry`; the splats are segmented in 3D once per scene, :mod:`.proposals3d`, cached in
+``WORK/supervision/geometry/segments3d.npz``). Without fitted splats the image-only cues are used and one log
+line says so. Which cues a file used is recorded in its settings (``cues``: the switches and the
+content hash of the splat file) and in ``meta.json``; fitting the splats later, or refitting them,
+changes the cues and so recomputes the files.
 """
 
 from __future__ import annotations
@@ -38,9 +46,17 @@ __all__ = [  # the last six live in build, format and preview; importable from h
     "supervise_image",
 ]
 
-VERSION = 1
+VERSION = 2
 """Bump when the algorithm changes, so that old caches are recomputed."""
 _NOT_CACHE_KEYS = ("workers", "preview")
+SEGMENTS_FILE = "segments3d.npz"
+_GEOMETRY_3D_KEYS = (
+    "geometry_radii",
+    "geometry_plane_tol",
+    "geometry_plane_min_frac",
+    "geometry_inner_min_frac",
+    "geometry_max_planes",
+)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -88,6 +104,88 @@ def image_settings(cfg, view, scene_dir: Path) -> dict:
     return out
 
 
+def _content_hash(path: Path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+class SceneGeometry:
+    """The fitted splats of a work folder and their 3D segmentation, when the cues ask for them."""
+
+    def __init__(self, splats=None, segmentation=None, cues: dict | None = None):
+        self.splats = splats
+        self.segmentation = segmentation
+        self.cues = cues or {"geometry": False}
+
+    @property
+    def active(self) -> bool:
+        return self.splats is not None
+
+    def view(self, view, scfg):
+        """The ViewGeometry of ``view`` at the supervision's working size (None: no geometry)."""
+        if not self.active:
+            return None
+        from h2g_points.supervision.geometry import render_view_geometry, working_size
+
+        h, w = working_size(int(view.height), int(view.width), scfg)
+        return render_view_geometry(
+            self.splats, view, h, w, normals=scfg.geometry_normals, segmentation=self.segmentation
+        )
+
+
+def scene_geometry(work, scfg, views, seed: int = 0) -> SceneGeometry:
+    """The cues of this work folder: the fitted splats and their 3D segmentation (cached) when
+    ``supervision.geometry`` is on and the splats exist; otherwise image-only (one log line)."""
+    from h2g_points.utils.log import note
+
+    wanted = scfg.geometry and (scfg.geometry_edges or scfg.geometry_proposals3d or scfg.geometry_descriptors)
+    if not wanted:
+        return SceneGeometry(cues={"geometry": False})
+    if not work.splats_file.exists():
+        note(
+            f"supervision: no fitted splats in {work.splats_file} (the colour stage has not run): "
+            "image-only cues (colour and texture); 'h2g-points run' fits the splats first"
+        )
+        return SceneGeometry(cues={"geometry": False, "reason": "no fitted splats"})
+    from h2g_points.splats import Splats
+
+    splats = Splats.load(work.splats_file)
+    cues = {
+        "geometry": True,
+        "edges": bool(scfg.geometry_edges and scfg.proposals == "builtin"),
+        "proposals3d": bool(scfg.geometry_proposals3d),
+        "descriptors": bool(scfg.geometry_descriptors),
+        "normals": scfg.geometry_normals,
+        "splats": _content_hash(work.splats_file),
+    }
+    seg = None
+    if scfg.geometry_proposals3d or (scfg.geometry_straddle > 0 and scfg.proposals == "builtin"):
+        from h2g_points.supervision.proposals3d import Segmentation3D, segment_splats
+
+        settings = {
+            "version": VERSION,
+            "splats": cues["splats"],
+            "params": {k: getattr(scfg, k) for k in _GEOMETRY_3D_KEYS},
+            "cameras": settings_hash([np.asarray(v.cam_from_world).round(6).tolist() for v in views]),
+            "seed": seed,
+        }
+        h = settings_hash(settings)
+        path = work.supervision_dir / "geometry" / SEGMENTS_FILE
+        if cached_hash(path) == h:
+            seg = Segmentation3D.load(path)
+        else:
+            seg = segment_splats(splats, views, scfg, seed=seed)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            seg.save(path, settings_hash=np.array(h))
+        cues["segments"] = h
+    return SceneGeometry(splats, seg, cues)
+
+
 def cached_hash(path: Path) -> str | None:
     """settings_hash of an existing supervision file (None if absent or unreadable)."""
     if not path.exists():
@@ -112,12 +210,13 @@ def _run_one(task: dict) -> dict:
     try:
         cfg = task["cfg"]
         image = task["image"]
-        sup = supervise_image(image, cfg, stem=task["stem"], scene_dir=task["scene_dir"])
+        geometry = task.get("geometry")
+        sup = supervise_image(image, cfg, stem=task["stem"], scene_dir=task["scene_dir"], geometry=geometry)
         sup.settings = task["settings"]
         sup.settings_hash = task["hash"]
         sup.save(task["out"])
         if cfg.preview:
-            atomic_write_image(task["preview"], preview_image(image, sup))
+            atomic_write_image(task["preview"], preview_image(image, sup, geometry))
         return {"name": name, "stats": sup.stats}
     except InputError as exc:
         return {"name": name, "input_error": str(exc)}
@@ -170,11 +269,13 @@ def supervise_scene(scene_dir: str | os.PathLike, work_dir: str | os.PathLike, c
 
         load_dino(scfg.dino_checkpoint, scfg.model_device)
 
+    geo = scene_geometry(work, scfg, scene.train_views or views, seed=int(getattr(cfg, "seed", 0)))
     paths, todo = [], []
     reused = 0
     for v in views:
         out = work.supervision_file(v.stem)
         settings = image_settings(scfg, v, scene_dir)
+        settings["cues"] = geo.cues
         h = settings_hash(settings)
         paths.append(out)
         if cached_hash(out) == h and (not scfg.preview or (work.preview_dir / f"{v.stem}.png").exists()):
@@ -188,6 +289,7 @@ def supervise_scene(scene_dir: str | os.PathLike, work_dir: str | os.PathLike, c
                 "name": v.name,
                 "stem": v.stem,
                 "image": v.load_image() if hasattr(v, "load_image") else v.image,
+                "geometry": geo.view(v, scfg),
                 "cfg": scfg,
                 "scene_dir": str(scene_dir),
                 "settings": settings,
@@ -239,6 +341,10 @@ def supervise_scene(scene_dir: str | os.PathLike, work_dir: str | os.PathLike, c
                 "proposals": scfg.proposals,
                 "descriptors": scfg.descriptors,
                 "tree_mode": scfg.tree_mode,
+                "cues": geo.cues,
+                "mean_proposals3d": float(np.mean([p.get("proposals3d", 0) for p in per])),
+                "mean_straddling_dropped": float(np.mean([p.get("straddling_dropped", 0) for p in per])),
+                "segments3d": geo.segmentation.info if geo.segmentation is not None else None,
             }
         )
     return paths

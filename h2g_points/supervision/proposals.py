@@ -43,8 +43,12 @@ _STRATEGY_WEIGHTS = {
 }
 
 
-def _superpixel_features(small: np.ndarray, sp: np.ndarray, S: int) -> dict:
-    """Per-superpixel histograms, sizes and boundary statistics of a small RGB image."""
+def _superpixel_features(small: np.ndarray, sp: np.ndarray, S: int, edges: dict | None = None) -> dict:
+    """Per-superpixel histograms, sizes and boundary statistics of a small RGB image.
+
+    ``edges`` (optional, maps at the size of ``sp``): ``jump`` (1 where a depth jump is), ``depth``
+    and ``crease`` (boundary costs in [0, 1]); their sums over each boundary are kept beside the
+    colour edge's."""
     h, w = sp.shape
     lab = cv2.cvtColor(small.astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
     flat = sp.ravel()
@@ -70,14 +74,16 @@ def _superpixel_features(small: np.ndarray, sp: np.ndarray, S: int) -> dict:
     # boundaries between 4-neighbouring superpixels: Lab distance across them (smoothed image)
     blur = cv2.GaussianBlur(lab, (0, 0), 1.0)
     a_parts, b_parts, d_parts = [], [], []
-    for sa, sb, la, lb in (
-        (sp[:, :-1], sp[:, 1:], blur[:, :-1], blur[:, 1:]),
-        (sp[:-1, :], sp[1:, :], blur[:-1, :], blur[1:, :]),
-    ):
+    g_parts: dict[str, list[np.ndarray]] = {k: [] for k in (edges or {})}
+    for ya, xa, yb, xb in ((slice(None), slice(0, -1), slice(None), slice(1, None)),
+                           (slice(0, -1), slice(None), slice(1, None), slice(None))):  # fmt: skip
+        sa, sb = sp[ya, xa], sp[yb, xb]
         diff = sa != sb
         a_parts.append(sa[diff])
         b_parts.append(sb[diff])
-        d_parts.append(np.linalg.norm(la[diff] - lb[diff], axis=1))
+        d_parts.append(np.linalg.norm(blur[ya, xa][diff] - blur[yb, xb][diff], axis=1))
+        for k, m in (edges or {}).items():  # the larger of the two pixels' values
+            g_parts[k].append(np.maximum(m[ya, xa][diff], m[yb, xb][diff]))
     a = np.concatenate(a_parts).astype(np.int64)
     b = np.concatenate(b_parts).astype(np.int64)
     d = np.concatenate(d_parts).astype(np.float64)
@@ -86,7 +92,7 @@ def _superpixel_features(small: np.ndarray, sp: np.ndarray, S: int) -> dict:
     uk, inv = np.unique(key, return_inverse=True)
     bsum = np.bincount(inv, weights=d)
     bcnt = np.bincount(inv).astype(np.float64)
-    return {
+    out = {
         "size": size,
         "hc": hc,
         "ht": ht,
@@ -95,30 +101,52 @@ def _superpixel_features(small: np.ndarray, sp: np.ndarray, S: int) -> dict:
         "bcnt": bcnt,
         "total": float(h * w),
     }
+    for k, parts in g_parts.items():
+        out[f"g_{k}"] = np.bincount(inv, weights=np.concatenate(parts).astype(np.float64), minlength=uk.size)
+    return out
 
 
-def _merge_hierarchy(feat: dict, S: int, levels: list[int], strategy: str) -> list[np.ndarray]:
-    """Greedy merging of adjacent regions; the partition (root id per superpixel) at each level."""
+def _merge_hierarchy(
+    feat: dict, S: int, levels: list[int], strategy: str, geo: dict | None = None
+) -> list[np.ndarray]:
+    """Greedy merging of adjacent regions; the partition (root id per superpixel) at each level.
+
+    ``geo`` (geometry cues, from :func:`_edge_maps`): weights ``depth`` and ``crease`` of the depth
+    and crease costs of a boundary, added to its colour edge cost; ``agree``: two regions whose
+    boundary is mostly a depth jump are merged only when their colour histograms intersect by more
+    than this (otherwise never).
+    """
     wb, wc, wt = _STRATEGY_WEIGHTS[strategy]
     size = feat["size"].copy()
     hc = feat["hc"].copy()
     ht = feat["ht"].copy()
     total = feat["total"]
+    gkeys = [k for k in ("jump", "depth", "crease") if geo is not None and f"g_{k}" in feat]
+    cols = [feat["bsum"], feat["bcnt"]] + [feat[f"g_{k}"] for k in gkeys]
     nbr: list[dict[int, list[float]]] = [dict() for _ in range(S)]
-    for (i, j), s, c in zip(feat["pairs"].tolist(), feat["bsum"].tolist(), feat["bcnt"].tolist()):
-        nbr[i][j] = [s, c]
-        nbr[j][i] = [s, c]
+    for (i, j), row in zip(feat["pairs"].tolist(), np.stack(cols, axis=1).tolist()):
+        nbr[i][j] = row
+        nbr[j][i] = row
     bmean = feat["bsum"] / np.maximum(feat["bcnt"], 1)
     bscale = float(np.median(bmean)) if bmean.size else 1.0
     bscale = max(bscale, 1e-6)
+    gw = [0.0 if k == "jump" else float(geo.get(k, 0.0)) for k in gkeys] if geo else []
+    agree = float(geo.get("agree", 1.0)) if geo else 1.0
+    jump_col = 2 + gkeys.index("jump") if "jump" in gkeys else -1
 
     def dist(i: int, j: int) -> float:
-        s, c = nbr[i][j]
+        row = nbr[i][j]
+        s, c = row[0], row[1]
         inter_c = np.minimum(hc[i] / size[i], hc[j] / size[j]).sum() / 3.0
+        if jump_col >= 0 and row[jump_col] > 0.5 * c and inter_c <= agree:
+            return np.inf  # a depth jump between regions that do not look alike: never merged
+        edge = min(s / c / bscale, 4.0) / 4.0
+        for k, wk in enumerate(gw):
+            edge += wk * row[2 + k] / c
         ti, tj = ht[i] / ht[i].sum(), ht[j] / ht[j].sum()
         inter_t = np.minimum(ti, tj).sum()
         return (
-            wb * min(s / c / bscale, 4.0) / 4.0 * 2.0
+            wb * edge * 2.0
             + wc * (1.0 - inter_c)
             + wt * (1.0 - inter_t)
             + _SIZE_WEIGHT * (size[i] + size[j]) / total
@@ -126,6 +154,7 @@ def _merge_hierarchy(feat: dict, S: int, levels: list[int], strategy: str) -> li
 
     version = [0] * S
     heap = [(dist(i, j), i, j, 0, 0) for i in range(S) for j in nbr[i] if i < j]
+    heap = [e for e in heap if e[0] < np.inf]
     heapq.heapify(heap)
     uf = np.arange(S)
     active = S
@@ -156,29 +185,76 @@ def _merge_hierarchy(feat: dict, S: int, levels: list[int], strategy: str) -> li
         version[i] += 1
         del nbr[i][j]
         del nbr[j][i]
-        for k, (s, c) in nbr[j].items():
+        for k, row in nbr[j].items():
             del nbr[k][j]
             if k in nbr[i]:
-                nbr[i][k][0] += s
-                nbr[i][k][1] += c
+                acc = nbr[i][k]
+                for q, v in enumerate(row):
+                    acc[q] += v
             else:
-                nbr[i][k] = [s, c]
+                nbr[i][k] = list(row)
             nbr[k][i] = nbr[i][k]
         nbr[j] = {}
         for k in nbr[i]:
             a, b = (i, k) if i < k else (k, i)
-            heapq.heappush(heap, (dist(a, b), a, b, version[a], version[b]))
+            dab = dist(a, b)
+            if dab < np.inf:
+                heapq.heappush(heap, (dab, a, b, version[a], version[b]))
         active -= 1
         while ti < len(targets) and targets[ti] >= active:
             out.append(find_all())
             ti += 1
+    if ti < len(targets):  # no merge left (blocked by depth jumps): the final partition stands for the rest
+        out.append(find_all())
     return out
 
 
-def builtin_proposals(image: np.ndarray, cfg) -> ProposalSet:
+def _edge_maps(geometry, cfg) -> dict:
+    """Per-pixel geometric boundary cues at the working size: ``jump`` (1 at a depth jump, relative to
+    the depth), ``depth`` (jump strength in [0, 1]) and ``crease`` (normal crease in [0, 1])."""
+    from h2g_points.supervision.geometry import depth_jumps, normal_creases
+
+    g = depth_jumps(geometry)
+    c = normal_creases(geometry)
+    crease_ref = 1.0 - np.cos(np.deg2rad(cfg.geometry_crease_deg))
+    return {
+        "jump": (g >= cfg.geometry_jump).astype(np.float32),
+        "depth": np.minimum(g / cfg.geometry_jump, 1.0).astype(np.float32),
+        "crease": np.minimum(c / max(crease_ref, 1e-6), 1.0).astype(np.float32),
+    }
+
+
+def split_at_jumps(sp: np.ndarray, logd: np.ndarray, valid: np.ndarray, jump: float) -> np.ndarray:
+    """Superpixels cut where neighbouring pixels differ by more than ``jump`` in log depth (or one has
+    no surface): the 4-connected pieces of each superpixel, numbered 0.. (int64 [h, w])."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    h, w = sp.shape
+    idx = np.arange(h * w).reshape(h, w)
+    rows, cols = [], []
+    for a, b in (((slice(None), slice(0, -1)), (slice(None), slice(1, None))),
+                 ((slice(0, -1), slice(None)), (slice(1, None), slice(None)))):  # fmt: skip
+        same = sp[a] == sp[b]
+        both = valid[a] & valid[b]
+        close = np.abs(logd[a] - logd[b]) < jump
+        link = same & ((both & close) | (~valid[a] & ~valid[b]))
+        rows.append(idx[a][link])
+        cols.append(idx[b][link])
+    r = np.concatenate(rows)
+    c = np.concatenate(cols)
+    g = coo_matrix((np.ones(r.size, np.int8), (r, c)), shape=(h * w, h * w))
+    _, comp = connected_components(g, directed=False)
+    return comp.reshape(h, w).astype(np.int64)
+
+
+def builtin_proposals(image: np.ndarray, cfg, geometry=None) -> ProposalSet:
     """Nested, overlapping multi-scale masks from the image alone (see the module docstring).
 
-    ``image`` uint8 [H, W, 3] RGB; ``cfg`` a SupervisionConfig (``builtin_*`` keys).
+    ``image`` uint8 [H, W, 3] RGB; ``cfg`` a SupervisionConfig (``builtin_*`` keys). ``geometry``: a
+    :class:`~h2g_points.supervision.geometry.ViewGeometry` of the view (any size; resampled to the
+    working size) whose depth jumps and normal creases join the colour edges
+    (``supervision.geometry_edges``).
     """
     from skimage.segmentation import felzenszwalb
 
@@ -192,13 +268,24 @@ def builtin_proposals(image: np.ndarray, cfg) -> ProposalSet:
     h, w = small.shape[:2]
     sp = felzenszwalb(small, scale=cfg.builtin_segment_scale, sigma=0.8, min_size=max(8, int(h * w * 2e-4)))
     sp = sp.astype(np.int64)
+    edges, geo = None, None
+    if geometry is not None and getattr(cfg, "geometry_edges", False):
+        gm = geometry.resized((h, w))
+        logd = np.where(gm.valid, np.log(np.maximum(gm.depth, 1e-12)), 0.0)
+        sp = split_at_jumps(sp, logd, gm.valid, cfg.geometry_jump)
+        edges = _edge_maps(gm, cfg)
+        geo = {
+            "depth": cfg.geometry_depth_weight,
+            "crease": cfg.geometry_crease_weight,
+            "agree": cfg.geometry_jump_agree,
+        }
     S = int(sp.max()) + 1
-    feat = _superpixel_features(small, sp, S)
+    feat = _superpixel_features(small, sp, S, edges)
     rows: dict[bytes, np.ndarray] = {}
     sizes = feat["size"]
     total = feat["total"]
     for strategy in cfg.builtin_strategies:
-        for part in _merge_hierarchy(feat, S, list(cfg.builtin_levels), strategy):
+        for part in _merge_hierarchy(feat, S, list(cfg.builtin_levels), strategy, geo):
             for r in np.unique(part):
                 member = part == r
                 frac = sizes[member].sum() / total
@@ -544,12 +631,13 @@ def sam_proposals(image: np.ndarray, cfg) -> ProposalSet:
 
 
 def image_proposals(
-    image: np.ndarray, cfg, *, stem: str, scene_dir: str | os.PathLike | None = None
+    image: np.ndarray, cfg, *, stem: str, scene_dir: str | os.PathLike | None = None, geometry=None
 ) -> ProposalSet:
-    """Proposals of one image (uint8 [H, W, 3] RGB) from the configured source."""
+    """Proposals of one image (uint8 [H, W, 3] RGB) from the configured source (``geometry``: the
+    view's rendered geometry, used by the 'builtin' source)."""
     H, W = image.shape[:2]
     if cfg.proposals == "builtin":
-        return builtin_proposals(image, cfg)
+        return builtin_proposals(image, cfg, geometry)
     if cfg.proposals == "sam":
         return sam_proposals(image, cfg)
     if cfg.proposals == "folder":

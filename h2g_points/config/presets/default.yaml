@@ -28,6 +28,23 @@ supervision:
   builtin_strategies: [boundary, appearance]
   builtin_min_area: 0.002
   builtin_max_area: 0.95
+  geometry: true
+  geometry_edges: true
+  geometry_proposals3d: true
+  geometry_descriptors: true
+  geometry_normals: splats
+  geometry_jump: 0.1
+  geometry_jump_agree: 0.85
+  geometry_crease_deg: 30.0
+  geometry_depth_weight: 1.0
+  geometry_crease_weight: 1.0
+  geometry_straddle: 0.8
+  geometry_descriptor_weight: 1.0
+  geometry_radii: [1.5, 2.0, 3.0]
+  geometry_plane_tol: 1.0
+  geometry_plane_min_frac: 0.02
+  geometry_inner_min_frac: 0.15
+  geometry_max_planes: 8
   containment: 0.8
   closing_kernel: 5
   min_leaf_area: 64

@@ -1,0 +1,690 @@
+"""3D proposals from the colour stage's fitted splats, consistent across views by construction.
+
+The splat cloud is segmented once per scene (:func:`segment_splats`); every partition of the result
+is rendered into each view as masks of the segments' visible, unoccluded parts
+(:func:`~h2g_points.supervision.geometry.visible_segments`) and added to the view's proposals.
+
+1. **Cloud and unit.** Splats with opacity >= ``MIN_OPACITY`` and a finite, not huge footprint.
+   The unit of every distance is the cloud's spacing ``s``: the lower quartile of the distances of
+   the splats to their 4th nearest neighbour, the spacing where the cloud is dense (scenes from
+   COLMAP have no metric scale).
+2. **Support planes** (RANSAC): the plane with the most splats within ``geometry_plane_tol`` times
+   their own spacing (at least ``s``; hypotheses: least-squares planes of the neighbourhoods of
+   random splats, refined by a least-squares fit of the inliers);
+   of its inliers only the connected pieces (radius 2 s) with at least ``geometry_plane_min_frac``
+   of the cloud are kept; repeated on the rest, at most ``geometry_max_planes`` times. A plane with
+   (nearly) the whole cloud on one side (all but ``BOUNDING_FRAC``) bounds the scene: a floor, a
+   wall, a ceiling, the table a scanned object stands on. Inside each group (step 3) the same search
+   with ``geometry_inner_min_frac`` of the group finds inner support surfaces (a table top, the top
+   of a brick) -- when the cameras tell which way is up (their mean image-down direction), only
+   those facing up.
+3. **Clusters.** The splats off the bounding planes, connected at each radius of
+   ``geometry_radii`` (times ``s``; single linkage on a voxel grid), are the *groups* (a table with
+   what stands on it); the splats off every support plane, at the same radii, are the *objects*.
+   Single linkage nests: a cluster at a smaller radius lies inside one at a larger radius, so the
+   radii give nested proposals. Clusters of fewer than ``MIN_CLUSTER`` splats are noise.
+4. **Support surfaces are proposals of their own** (the partition ``support``), never the parent of
+   what stands on them: a plane's mask in a view does not hold the objects standing on it. An inner
+   support surface together with the object clusters hanging below it (a table top and its legs) is
+   the partition ``supported`` (needs the up direction).
+
+Partitions are stored as ``labels`` int32 [P, N] (the segment of every splat, -1: none), with the
+partition names; ``WORK/supervision/geometry/segments3d.npz`` caches them per scene.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+MIN_OPACITY = 0.1
+"""Splats more transparent than this take no part in the 3D segmentation."""
+HUGE_FOOTPRINT = 50.0
+"""Splats whose largest scale exceeds this many spacings take no part (background blobs)."""
+BOUNDING_FRAC = 0.03
+"""A plane bounds the scene when at most this fraction of the other splats lies on its far side."""
+MIN_CLUSTER = 20
+"""Clusters with fewer splats are noise (label -1)."""
+LINK_NEIGHBOURS = 32
+"""Link candidates per splat in the clustering (its nearest neighbours)."""
+STAND_FRAC = 0.8
+"""A cluster stands on (hangs below) a support surface when this fraction of its splats off the
+plane lies above (below) it."""
+HANG_FRAC = 0.8
+"""... and hangs below it when this fraction of it lies inside the surface's footprint."""
+FOOTPRINT_MARGIN = 3.0
+"""A surface's footprint: the convex hull of its splats in its plane, grown by this many spacings."""
+TOUCH_POINTS = 3
+"""A cluster with this many splats within twice its reach of a surface touches it."""
+RANSAC_ITERS = 1024
+"""Plane hypotheses per search: least-squares planes of random splats' neighbourhoods."""
+RANSAC_REFINE = 8
+"""The best hypotheses are refined on their inliers; the best refined plane wins."""
+LOCAL_NEIGHBOURS = 12
+"""Neighbours of a splat's local plane (its normal, the plane hypotheses)."""
+NORMAL_COS = 0.85
+"""A plane's inliers have local normals within about 30 degrees of its normal."""
+RANSAC_SAMPLE = 20000
+"""Hypotheses are scored on at most this many splats."""
+UP_COS = 0.8
+"""An inner support plane faces up when |normal . up| exceeds this (about 37 degrees)."""
+LOCAL_TOL_CAP = 8.0
+"""A splat's plane tolerance follows its own spacing up to this many times the cloud's."""
+
+
+@dataclass
+class Segmentation3D:
+    """Partitions of the splats (see the module docstring)."""
+
+    labels: np.ndarray  # int32 [P, N]
+    names: list[str] = field(default_factory=list)
+    info: dict = field(default_factory=dict)
+
+    @property
+    def n_partitions(self) -> int:
+        return int(self.labels.shape[0])
+
+    @property
+    def n_splats(self) -> int:
+        return int(self.labels.shape[1])
+
+    def save(self, path, **extra) -> Path:
+        from h2g_points.utils.io import atomic_savez
+
+        return atomic_savez(
+            path,
+            labels=self.labels.astype(np.int32),
+            names=np.array(json.dumps(self.names)),
+            info=np.array(json.dumps(self.info, sort_keys=True)),
+            **extra,
+        )
+
+    @staticmethod
+    def load(path) -> Segmentation3D:
+        with np.load(path, allow_pickle=False) as z:
+            return Segmentation3D(
+                labels=z["labels"].astype(np.int32),
+                names=list(json.loads(str(z["names"]))),
+                info=json.loads(str(z["info"])),
+            )
+
+
+# ----------------------------------------------------------------------------------------------
+# small parts
+
+
+SPACING_QUANTILE = 0.25
+"""The cloud's spacing is this quantile of the distances to the 4th nearest neighbour: the spacing
+of the densely sampled parts (objects the cameras look at), not of the sparse background."""
+
+
+def cloud_spacing(
+    xyz: np.ndarray, rng: np.random.Generator, k: int = 4, quantile: float = SPACING_QUANTILE
+) -> float:
+    """``quantile`` of the distances of the points to their ``k``-th nearest neighbour (on a
+    subsample of 20000)."""
+    from scipy.spatial import cKDTree
+
+    if xyz.shape[0] <= k:
+        return 1.0
+    tree = cKDTree(xyz)
+    sub = xyz if xyz.shape[0] <= 20000 else xyz[rng.choice(xyz.shape[0], 20000, replace=False)]
+    d, _ = tree.query(sub, k=k + 1)
+    s = float(np.quantile(d[:, k], quantile))
+    return s if s > 0 else 1.0
+
+
+def up_direction(views) -> np.ndarray | None:
+    """World 'up' from the cameras: minus their mean image-down axis (None when they disagree)."""
+    downs = [np.asarray(v.cam_from_world, np.float64)[1, :3] for v in views]  # row 1 of R: cam y in world
+    if not downs:
+        return None
+    m = np.mean(downs, axis=0)
+    n = float(np.linalg.norm(m))
+    return None if n < 0.5 else -m / n
+
+
+def radius_components(xyz: np.ndarray, radius: float) -> np.ndarray:
+    """int64 [n] connected components of the points linked within ``radius`` (single linkage on voxels
+    of side radius / 2: points of one voxel are linked, voxels whose centroids lie within the radius)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    n = xyz.shape[0]
+    if n == 0:
+        return np.zeros(0, np.int64)
+    v = np.floor((xyz - xyz.min(axis=0)) / (radius / 2.0)).astype(np.int64)
+    dims = v.max(axis=0) + 1
+    key = (v[:, 0] * dims[1] + v[:, 1]) * dims[2] + v[:, 2]
+    _, inv = np.unique(key, return_inverse=True)
+    inv = inv.reshape(-1)
+    V = int(inv.max()) + 1
+    cnt = np.bincount(inv, minlength=V).astype(np.float64)
+    cent = (
+        np.stack([np.bincount(inv, weights=xyz[:, c], minlength=V) for c in range(3)], axis=1) / cnt[:, None]
+    )
+    pairs = cKDTree(cent).query_pairs(radius, output_type="ndarray")
+    g = coo_matrix((np.ones(pairs.shape[0]), (pairs[:, 0], pairs[:, 1])), shape=(V, V))
+    _, comp = connected_components(g, directed=False)
+    return comp[inv].astype(np.int64)
+
+
+def linked_components(xyz: np.ndarray, local: np.ndarray, factors: list[float], k: int = LINK_NEIGHBOURS):
+    """Connected components (int64 [n] each) of the points linked when their distance is at most
+    ``factor * min(local_i, local_j)`` (``local`` [n]: each point's own spacing), one per factor: a
+    link is judged by the denser side, so a sparse background does not reach into a dense object,
+    and the components of a smaller factor nest in those of a larger one. Candidates are the ``k``
+    nearest neighbours (exact when a point's k-th neighbour lies beyond its largest radius)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    n = xyz.shape[0]
+    if n == 0:
+        return [np.zeros(0, np.int64) for _ in factors]
+    kk = min(k + 1, n)
+    d, nb = cKDTree(xyz).query(xyz, k=kk)
+    d = np.asarray(d).reshape(n, kk)[:, 1:]
+    nb = np.asarray(nb).reshape(n, kk)[:, 1:]
+    lim = np.minimum(local[:, None], local[nb])
+    rows = np.repeat(np.arange(n), kk - 1)
+    out = []
+    for f in factors:
+        sel = (d <= f * lim).ravel()
+        g = coo_matrix((np.ones(int(sel.sum()), np.int8), (rows[sel], nb.ravel()[sel])), shape=(n, n))
+        out.append(connected_components(g, directed=False)[1].astype(np.int64))
+    return out
+
+
+def _relabel(comp: np.ndarray, min_size: int) -> np.ndarray:
+    """Components numbered 0.. by decreasing size; those under ``min_size`` become -1."""
+    if comp.size == 0:
+        return comp.astype(np.int64)
+    ids, inv, counts = np.unique(comp, return_inverse=True, return_counts=True)
+    order = np.argsort(-counts, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    out = rank[inv.reshape(-1)]
+    out[counts[inv.reshape(-1)] < min_size] = -1
+    big = np.unique(out[out >= 0])
+    remap = np.full(order.size, -1, np.int64)
+    remap[big] = np.arange(big.size)
+    return np.where(out >= 0, remap[np.maximum(out, 0)], -1)
+
+
+def local_frames(xyz: np.ndarray, k: int = LOCAL_NEIGHBOURS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per point: the centroid [n, 3] and unit normal [n, 3] (least-squares plane) of its ``k`` nearest
+    neighbours, and its distance to the 4th nearest [n]."""
+    from scipy.spatial import cKDTree
+
+    n = xyz.shape[0]
+    k = min(k, n)
+    d, nb = cKDTree(xyz).query(xyz, k=k)
+    d = np.asarray(d).reshape(n, k)
+    nb = np.asarray(nb).reshape(n, k)
+    centre = np.zeros((n, 3))
+    normal = np.zeros((n, 3))
+    for lo in range(0, n, 50000):  # batched: [b, k, 3] neighbourhoods
+        pts = xyz[nb[lo : lo + 50000]]
+        c = pts.mean(axis=1)
+        q = pts - c[:, None]
+        _, v = np.linalg.eigh(np.einsum("ikc,ikd->icd", q, q))
+        centre[lo : lo + 50000] = c
+        normal[lo : lo + 50000] = v[:, :, 0]
+    return centre, normal, d[:, min(4, k - 1)]
+
+
+def ransac_plane(
+    xyz: np.ndarray,
+    tol: np.ndarray,
+    normals: np.ndarray,
+    centres: np.ndarray,
+    rng: np.random.Generator,
+    up: np.ndarray | None = None,
+) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """(unit normal, offset, inlier bool [n]) of the plane ``n . x + d = 0`` with the most inliers: points
+    within their tolerance ``tol`` [n] of it whose local ``normals`` [n, 3] are within ~30 degrees of its
+    normal. Hypotheses: the local planes (``centres``, ``normals``) of random points; the best few are
+    refined on their inliers. With ``up``, only planes facing up (|n . up| > UP_COS). None: no plane."""
+    n = xyz.shape[0]
+    if n < 3:
+        return None
+    pick = np.arange(n) if n <= RANSAC_SAMPLE else rng.choice(n, RANSAC_SAMPLE, replace=False)
+    seeds = rng.integers(0, n, size=RANSAC_ITERS)
+    nrm, a = normals[seeds], centres[seeds]
+    if up is not None:
+        face = np.abs(nrm @ up) > UP_COS
+        nrm, a = nrm[face], a[face]
+    if nrm.shape[0] == 0:
+        return None
+    d = -(nrm * a).sum(axis=1)
+
+    def inliers_of(nv, dv):
+        return (np.abs(xyz @ nv + dv) < tol) & (np.abs(normals @ nv) > NORMAL_COS)
+
+    near = np.abs(xyz[pick] @ nrm.T + d[None, :]) < tol[pick, None]
+    counts = (near & (np.abs(normals[pick] @ nrm.T) > NORMAL_COS)).sum(axis=0)
+    best_fit, best_count = None, -1
+    for h in np.argsort(-counts, kind="stable")[:RANSAC_REFINE]:
+        normal, off = nrm[h], float(d[h])
+        for _ in range(2):  # least-squares plane of the inliers, twice
+            inl = inliers_of(normal, off)
+            if inl.sum() < 3:
+                break
+            p = xyz[inl]
+            c0 = p.mean(axis=0)
+            _, _, vt = np.linalg.svd(p - c0, full_matrices=False)
+            if up is not None and abs(float(vt[2] @ up)) <= UP_COS:
+                break
+            normal, off = vt[2], float(-(vt[2] @ c0))
+        inl = inliers_of(normal, off)
+        if int(inl.sum()) > best_count:
+            best_fit, best_count = (normal, off, inl), int(inl.sum())
+    return best_fit
+
+
+def find_planes(
+    xyz: np.ndarray,
+    idx: np.ndarray,
+    *,
+    spacing: float,
+    tol: np.ndarray,
+    normals: np.ndarray,
+    centres: np.ndarray,
+    min_count: int,
+    max_planes: int,
+    rng: np.random.Generator,
+    up: np.ndarray | None = None,
+) -> list[dict]:
+    """Support planes among the points ``xyz[idx]`` (``tol`` [N]: inlier distance of every point): a
+    list of {normal, offset, members (indices into xyz)}, each the connected pieces of a RANSAC
+    plane's inliers with at least ``min_count`` points. A slab without such a piece is not searched
+    again; the search stops when the best plane left has fewer inliers than ``min_count``."""
+    planes: list[dict] = []
+    pool = np.asarray(idx, np.int64)  # where planes are searched: not yet tried
+    for _ in range(3 * max_planes):
+        if len(planes) >= max_planes or pool.size < max(min_count, 3):
+            break
+        fit = ransac_plane(xyz[pool], tol[pool], normals[pool], centres[pool], rng, up)
+        if fit is None:
+            break
+        normal, off, inl = fit
+        cand = pool[inl]
+        if cand.size < min_count:
+            break
+        # pieces linked at twice the inliers' own spacing (a wall far from the cameras is sparse)
+        own = cloud_spacing(xyz[cand], rng, quantile=0.5) if cand.size > 8 else spacing
+        comp = _relabel(radius_components(xyz[cand], 2.0 * max(own, spacing)), min_count)
+        members = cand[comp >= 0]
+        if members.size:
+            planes.append({"normal": normal, "offset": off, "members": members})
+        tried = np.ones(xyz.shape[0], bool)
+        tried[cand] = False
+        pool = pool[tried[pool]]
+    return planes
+
+
+def bounds_scene(plane: dict, xyz: np.ndarray, idx: np.ndarray, tol: np.ndarray) -> bool:
+    """Nearly all of ``xyz[idx]`` (other than the plane's own points) lies on one side of the plane."""
+    others = np.setdiff1d(idx, plane["members"], assume_unique=False)
+    if others.size == 0:
+        return True
+    sd = xyz[others] @ plane["normal"] + plane["offset"]
+    t = tol[others]
+    pos, neg = float((sd > t).mean()), float((sd < -t).mean())
+    return min(pos, neg) <= BOUNDING_FRAC
+
+
+# ----------------------------------------------------------------------------------------------
+# the segmentation
+
+
+def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
+    """The partitions of the module docstring for ``splats`` seen from ``views`` (``cfg``: the
+    SupervisionConfig, keys ``geometry_*``)."""
+    t0 = time.process_time()
+    rng = np.random.default_rng(seed)
+    xyz = splats.means.detach().double().numpy()
+    N = xyz.shape[0]
+    op = splats.opacities.detach().double().numpy()
+    sc = splats.scales.detach().double().numpy()
+    use = np.isfinite(xyz).all(axis=1) & np.isfinite(sc).all(axis=1) & (op >= MIN_OPACITY)
+    idx = np.flatnonzero(use)
+    s = cloud_spacing(xyz[idx], rng) if idx.size else 1.0
+    idx = idx[sc[idx].max(axis=1) <= HUGE_FOOTPRINT * s]
+    up = up_direction(views)
+    n_use = int(idx.size)
+    factors = sorted(cfg.geometry_radii)
+    # every splat's own spacing (distance to its 4th nearest, at least s) and local plane; its plane
+    # inlier distance is geometry_plane_tol times its spacing, so that a sparse, noisy background
+    # plane keeps its splats and a dense object gives few away
+    local = np.full(N, s)
+    normals = np.zeros((N, 3))
+    centres = np.zeros((N, 3))
+    if n_use > 4:
+        centres[idx], normals[idx], d4 = local_frames(xyz[idx])
+        local[idx] = np.clip(d4, s, LOCAL_TOL_CAP * s)
+    tol = cfg.geometry_plane_tol * local
+    plane_args = {"spacing": s, "tol": tol, "normals": normals, "centres": centres, "rng": rng}
+
+    # 1. support planes of the whole cloud; the bounding ones are the room's surfaces
+    planes = find_planes(
+        xyz,
+        idx,
+        min_count=max(MIN_CLUSTER, int(cfg.geometry_plane_min_frac * n_use)),
+        max_planes=cfg.geometry_max_planes,
+        **plane_args,
+    )
+    for p in planes:
+        p["bounding"] = bounds_scene(p, xyz, idx, tol)
+    room = np.full(N, -1, np.int64)
+    for k, p in enumerate(q for q in planes if q["bounding"]):
+        room[p["members"]] = k
+    off_room = idx[room[idx] < 0]
+
+    # 2. inner support surfaces: facing up, inside the clusters of what is off the room's surfaces
+    inner: list[dict] = []
+    if up is not None:
+        inner = [p for p in planes if not p["bounding"] and abs(float(p["normal"] @ up)) > UP_COS]
+        if cfg.geometry_inner_min_frac > 0 and off_room.size:
+            taken = np.zeros(N, bool)
+            for p in inner:
+                taken[p["members"]] = True
+            coarse = _relabel(linked_components(xyz[off_room], local[off_room], factors[-1:])[0], MIN_CLUSTER)
+            for g in range(int(coarse.max()) + 1 if coarse.size else 0):
+                members = off_room[(coarse == g) & ~taken[off_room]]
+                if members.size < 3 * MIN_CLUSTER:
+                    continue
+                inner += find_planes(
+                    xyz,
+                    members,
+                    min_count=max(MIN_CLUSTER, int(cfg.geometry_inner_min_frac * members.size)),
+                    max_planes=2,
+                    up=up,
+                    **plane_args,
+                )
+    support = np.full(N, -1, np.int64)
+    kept = []
+    for p in inner:
+        free = p["members"][support[p["members"]] < 0]
+        if free.size >= MIN_CLUSTER:
+            p["members"] = free
+            support[free] = len(kept)
+            kept.append(p)
+    inner = kept
+
+    # 3. clusters of what is off every support surface; what stands on or hangs below each surface
+    off = idx[(room[idx] < 0) & (support[idx] < 0)]
+    fine = np.full(N, -1, np.int64)
+    if off.size:
+        fine[off] = _relabel(linked_components(xyz[off], local[off], factors[:1])[0], MIN_CLUSTER)
+    tree = support_tree(xyz, inner, fine, up, local, factors[-1]) if inner else None
+
+    # 4. the top level: room surfaces, the largest support groups, the other clusters
+    top = np.full(N, -1, np.int64)
+    k = 0
+    if tree is not None:
+        for root in tree["roots"]:
+            top[tree["group_members"][root]] = k
+            k += 1
+    rest = idx[(room[idx] < 0) & (top[idx] < 0)]
+    if rest.size:
+        comp = _relabel(linked_components(xyz[rest], local[rest], factors[-1:])[0], MIN_CLUSTER)
+        top[rest] = np.where(comp >= 0, comp + k, -1)
+    names = ["room", "top"]
+    parts = [room, top]
+    if tree is not None:
+        for depth, layer in enumerate(tree["layers"]):
+            if depth == 0:
+                continue  # the roots are in 'top'
+            lab = np.full(N, -1, np.int64)
+            for j, q in enumerate(layer):
+                lab[tree["group_members"][q]] = j
+            names.append(f"support_group_{depth}")
+            parts.append(lab)
+        names += ["support", "supported"]
+        parts += [support, tree["objects"]]
+    # 5. objects: clusters inside each top-level segment (so that they nest), at every factor
+    objs = [np.full(N, -1, np.int64) for _ in factors]
+    base = [0] * len(factors)
+    for t in range(int(top.max()) + 1 if top.size else 0):
+        members = np.flatnonzero((top == t) & (support < 0))
+        if members.size < MIN_CLUSTER:
+            continue
+        for f, comp in enumerate(linked_components(xyz[members], local[members], factors)):
+            comp = _relabel(comp, MIN_CLUSTER)
+            objs[f][members] = np.where(comp >= 0, comp + base[f], -1)
+            base[f] += int(comp.max()) + 1 if comp.size else 0
+    for f, lab in zip(factors, objs):
+        names.append(f"object_f{f:g}")
+        parts.append(lab)
+
+    labels = np.stack(parts).astype(np.int32)
+    info = {
+        "splats": int(N),
+        "used": n_use,
+        "spacing": s,
+        "up": None if up is None else up.tolist(),
+        "planes": [
+            {"size": int(p["members"].size), "bounding": bool(p["bounding"]), "normal": p["normal"].tolist()}
+            for p in planes
+        ],
+        "inner_planes": [int(p["members"].size) for p in inner],
+        "support_roots": [] if tree is None else [int(r) for r in tree["roots"]],
+        "segments": {n: int(lab.max()) + 1 for n, lab in zip(names, labels)},
+        "cpu_seconds": time.process_time() - t0,
+    }
+    return Segmentation3D(labels=labels, names=names, info=info)
+
+
+def _footprint(points2d: np.ndarray, margin: float):
+    """A test "inside the convex hull of these 2D points, or within ``margin`` of one of them"."""
+    from scipy.spatial import Delaunay, QhullError, cKDTree
+
+    near = cKDTree(points2d)
+    try:
+        tri = Delaunay(points2d)
+    except (QhullError, ValueError):
+        tri = None
+
+    def inside(q: np.ndarray) -> np.ndarray:
+        d, _ = near.query(q, k=1, distance_upper_bound=margin)
+        out = np.isfinite(d)
+        if tri is not None:
+            out |= tri.find_simplex(q) >= 0
+        return out
+
+    return inside
+
+
+def support_tree(
+    xyz, inner: list[dict], clusters: np.ndarray, up: np.ndarray, local: np.ndarray, factor: float
+):
+    """What stands on and hangs below every inner support surface.
+
+    A cluster (``clusters`` int [N], -1: none) *touches* a surface when one of its splats lies within
+    ``factor`` times its own spacing of the surface's splats (or twice that, for sparse contacts:
+    see TOUCH_POINTS); it *stands on* it when it touches it, at least STAND_FRAC of its splats lie
+    above the plane and at least half inside the surface's footprint (the convex hull of its splats
+    in the plane, grown by FOOTPRINT_MARGIN spacings); it *hangs below* it (a table's legs) when it touches it, lies below and at least
+    HANG_FRAC of it inside the footprint. A surface whose object (itself and what hangs below it)
+    stands on another surface is that surface's child. Returns ``objects`` int64 [N] (surface k and
+    what hangs below it: k), ``group_members`` (per surface: its splats, what hangs below it, what
+    stands on it and the groups of its child surfaces), ``roots`` and ``layers`` (surfaces by depth).
+    """
+    from scipy.spatial import cKDTree
+
+    n_s = len(inner)
+    n_c = int(clusters.max()) + 1 if clusters.size else 0
+    stands = np.zeros((n_c, n_s), bool)
+    hangs = np.zeros((n_c, n_s), bool)
+    plane_stands = np.zeros((n_s, n_s), bool)  # plane i's piece itself stands on plane j
+    frames = []
+    for p in inner:
+        m = p["members"]
+        normal = p["normal"] if float(p["normal"] @ up) > 0 else -p["normal"]
+        c0 = xyz[m].mean(axis=0)
+        e1 = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(normal, e1)
+        basis = np.stack([e1, e2], axis=1)
+        lm = float(np.median(local[m]))
+        inside = _footprint((xyz[m] - c0) @ basis, FOOTPRINT_MARGIN * lm)
+        frames.append((normal, c0, basis, inside, cKDTree(xyz[m]), lm))
+    members_of = [np.flatnonzero(clusters == c) for c in range(n_c)]
+
+    def relation(pts: np.ndarray, j: int) -> tuple[bool, bool]:
+        normal, c0, basis, inside, tree, lm = frames[j]
+        reach = factor * np.maximum(local[pts], lm)
+        d, _ = tree.query(xyz[pts], k=1, distance_upper_bound=2.0 * float(reach.max()))
+        touch = int((d <= reach).sum()) >= 1 or int((d <= 2.0 * reach).sum()) >= TOUCH_POINTS
+        if not touch:
+            return False, False
+        h = (xyz[pts] - c0) @ normal
+        tol = local[pts]
+        n_off = max(int((np.abs(h) > tol).sum()), 1)  # splats off the plane (not its edge)
+        above, below = float((h > tol).sum()) / n_off, float((h < -tol).sum()) / n_off
+        within = float(np.mean(inside((xyz[pts] - c0) @ basis)))
+        return (above >= STAND_FRAC and within >= 0.5), (below >= STAND_FRAC and within >= HANG_FRAC)
+
+    for c, pts in enumerate(members_of):
+        for j in range(n_s):
+            stands[c, j], hangs[c, j] = relation(pts, j)
+    for i, p in enumerate(inner):
+        for j in range(n_s):
+            if i != j:
+                plane_stands[i, j] = relation(p["members"], j)[0]
+    # a cluster hanging below several surfaces belongs to the lowest one's object... to the first
+    objects = np.full(xyz.shape[0], -1, np.int64)
+    owner = np.full(n_c, -1, np.int64)
+    for c in range(n_c):
+        js = np.flatnonzero(hangs[c])
+        if js.size:
+            owner[c] = js[0]
+    for j, p in enumerate(inner):
+        objects[p["members"]] = j
+    for c in range(n_c):
+        if owner[c] >= 0:
+            objects[members_of[c]] = owner[c]
+    # surface i is a child of surface j when its object stands on j
+    parent = np.full(n_s, -1, np.int64)
+    for i in range(n_s):
+        on = plane_stands[i].copy()
+        for c in np.flatnonzero(owner == i):
+            on |= stands[c]
+        on[i] = False
+        if on.any():  # the highest surface it stands on: the one whose plane is nearest below
+            cands = np.flatnonzero(on)
+            hi = [float(frames[j][1] @ up) for j in cands]
+            parent[i] = cands[int(np.argmax(hi))]
+    # break cycles (two surfaces standing on each other): the lower one is the parent
+    for i in range(n_s):
+        seen, j = {i}, parent[i]
+        while j >= 0:
+            if j in seen:
+                parent[i] = -1
+                break
+            seen.add(j)
+            j = parent[j]
+    kids = [[] for _ in range(n_s)]
+    for i in range(n_s):
+        if parent[i] >= 0:
+            kids[parent[i]].append(i)
+    group_members: dict[int, np.ndarray] = {}
+
+    def gather(j: int) -> np.ndarray:
+        parts = [np.flatnonzero(objects == j)]
+        for c in np.flatnonzero(stands[:, j] & (owner < 0)):
+            parts.append(members_of[c])
+        for i in kids[j]:
+            parts.append(gather(i))
+        group_members[j] = np.unique(np.concatenate(parts))
+        return group_members[j]
+
+    roots = [j for j in range(n_s) if parent[j] < 0]
+    for r in roots:
+        gather(r)
+    # a cluster standing on two groups' surfaces goes to the first; groups of one layer must not overlap
+    layers, frontier = [], list(roots)
+    while frontier:
+        layers.append(frontier)
+        frontier = [i for j in frontier for i in kids[j]]
+    for layer in layers:
+        seen = np.zeros(xyz.shape[0], bool)
+        for j in layer:
+            g = group_members[j][~seen[group_members[j]]]
+            group_members[j] = g
+            seen[g] = True
+    return {"objects": objects, "group_members": group_members, "roots": roots, "layers": layers}
+
+
+# ----------------------------------------------------------------------------------------------
+# per view
+
+
+def top_level_map(geometry) -> np.ndarray | None:
+    """int32 [h, w]: the top-level 3D segment of every pixel (a surface bounding the scene, or a
+    segment of the partition 'top'; -1: none), or None when the view has no segments."""
+    names = list(geometry.partitions)
+    if "room" not in names or "top" not in names:
+        return None
+    room = geometry.segments[names.index("room")].astype(np.int64)
+    top = geometry.segments[names.index("top")].astype(np.int64)
+    base = max(int(room.max()) + 1, 0) if room.size else 0
+    return np.where(room >= 0, room, np.where(top >= 0, top + base, -1)).astype(np.int32)
+
+
+def segment_masks(geometry, shape: tuple[int, int], min_area: float, max_area: float, dup_iou: float = 0.95):
+    """The visible 3D segments of a view as a :class:`~h2g_points.supervision.leaves.ProposalSet` at
+    ``shape`` (h, w): one mask per segment of every partition, those covering less than ``min_area``
+    or more than ``max_area`` of the image dropped, and a mask whose IoU with an earlier one exceeds
+    ``dup_iou`` dropped (nested partitions repeat many segments)."""
+    import cv2
+
+    from h2g_points.supervision.leaves import ProposalSet
+
+    h, w = shape
+    masks = []
+    total = float(h * w)
+    for seg in geometry.segments:
+        if (seg.shape[0], seg.shape[1]) != (h, w):
+            seg = cv2.resize(seg, (w, h), interpolation=cv2.INTER_NEAREST)
+        ids, counts = np.unique(seg[seg >= 0], return_counts=True)
+        for i, c in zip(ids.tolist(), counts.tolist()):
+            if min_area <= c / total <= max_area:
+                masks.append(seg == i)
+    if not masks:
+        return ProposalSet.from_masks(np.zeros((0, h, w), bool))
+    props = ProposalSet.from_masks(np.stack(masks))
+    A = props.members.astype(np.float64)
+    area = A @ props.cell_areas().astype(np.float64)
+    inter = (A * props.cell_areas()[None, :]) @ A.T
+    iou = inter / np.maximum(area[:, None] + area[None, :] - inter, 1.0)
+    keep = np.ones(props.n_masks, bool)
+    for m in range(props.n_masks):
+        if keep[m] and m:
+            if (iou[m, :m][keep[:m]] > dup_iou).any():
+                keep[m] = False
+    return props.subset(keep)
+
+
+def straddling(props, top: np.ndarray, keep_frac: float, min_labelled: float = 0.5) -> np.ndarray:
+    """bool [M]: masks of ``props`` that straddle top-level 3D segments -- at least ``min_labelled``
+    of their pixels have a segment in ``top`` (int [h, w], -1: none) and no segment holds
+    ``keep_frac`` of those."""
+    cells = props.cells.ravel()
+    t = top.ravel().astype(np.int64)
+    ok = cells >= 0
+    C = props.members.shape[1]
+    T = int(t.max()) + 2 if t.size else 1
+    hist = np.bincount(cells[ok] * T + (t[ok] + 1), minlength=C * T).reshape(C, T).astype(np.float64)
+    per_mask = props.members.astype(np.float64) @ hist  # [M, T]; column 0: no segment
+    total = per_mask.sum(axis=1)
+    labelled = per_mask[:, 1:].sum(axis=1)
+    best = per_mask[:, 1:].max(axis=1) if T > 1 else np.zeros_like(total)
+    return (labelled >= min_labelled * np.maximum(total, 1)) & (best < keep_frac * np.maximum(labelled, 1))
