@@ -105,6 +105,9 @@ class SupervisionConfig:
     geometry_radii: list[float] = field(default_factory=lambda: [1.5, 2.0, 3.0])
     """3D clusters: linking radii in units of the cloud's spacing (median distance to the 4th nearest
     splat); one nested partition each."""
+    geometry_dense: float = 3.0
+    """3D clusters: only splats whose own spacing is at most this many times the cloud's spacing are
+    clustered (a textureless surface is a sparse scatter of splats that links everything); 0: all."""
     geometry_plane_tol: float = 1.0
     """Support planes: inlier distance in spacings."""
     geometry_plane_min_frac: float = 0.02
@@ -183,6 +186,8 @@ class SupervisionConfig:
                 raise bad(key, "a number in [0, 1]", getattr(self, key))
         if not self.geometry_radii or any(not r > 0 for r in self.geometry_radii):
             raise bad("geometry_radii", "a non-empty list of positive numbers", self.geometry_radii)
+        if self.geometry_dense < 0:
+            raise bad("geometry_dense", "a number >= 0", self.geometry_dense)
         if self.geometry_max_planes < 0:
             raise bad("geometry_max_planes", "an integer >= 0", self.geometry_max_planes)
         if self.model_device not in ("cpu", "cuda", "auto") and not self.model_device.startswith("cuda:"):

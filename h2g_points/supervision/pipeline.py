@@ -56,6 +56,7 @@ _GEOMETRY_3D_KEYS = (
     "geometry_plane_min_frac",
     "geometry_inner_min_frac",
     "geometry_max_planes",
+    "geometry_dense",
 )
 
 

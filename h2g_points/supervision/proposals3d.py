@@ -201,6 +201,29 @@ def linked_components(xyz: np.ndarray, local: np.ndarray, factors: list[float], 
     return out
 
 
+def cluster_adjacency(xyz: np.ndarray, local: np.ndarray, labels: np.ndarray, factor: float) -> list[set]:
+    """For every cluster of ``labels`` (int [n], -1: none), the clusters it links to at ``factor``
+    (the linking rule of :func:`linked_components`)."""
+    from scipy.spatial import cKDTree
+
+    n = xyz.shape[0]
+    K = int(labels.max()) + 1 if labels.size else 0
+    adj: list[set] = [set() for _ in range(K)]
+    if n < 2 or K == 0:
+        return adj
+    kk = min(LINK_NEIGHBOURS + 1, n)
+    d, nb = cKDTree(xyz).query(xyz, k=kk)
+    d, nb = np.asarray(d).reshape(n, kk)[:, 1:], np.asarray(nb).reshape(n, kk)[:, 1:]
+    link = d <= factor * np.minimum(local[:, None], local[nb])
+    a = np.repeat(labels, kk - 1)[link.ravel()]
+    b = labels[nb.ravel()[link.ravel()]]
+    sel = (a >= 0) & (b >= 0) & (a != b)
+    for i, j in set(zip(a[sel].tolist(), b[sel].tolist())):
+        adj[i].add(j)
+        adj[j].add(i)
+    return adj
+
+
 def _relabel(comp: np.ndarray, min_size: int) -> np.ndarray:
     """Components numbered 0.. by decreasing size; those under ``min_size`` become -1."""
     if comp.size == 0:
@@ -320,24 +343,41 @@ def find_planes(
         # pieces linked at twice the inliers' own spacing (a wall far from the cameras is sparse)
         own = cloud_spacing(xyz[cand], rng, quantile=0.5) if cand.size > 8 else spacing
         comp = _relabel(radius_components(xyz[cand], 2.0 * max(own, spacing)), min_count)
-        members = cand[comp >= 0]
-        if members.size:
-            planes.append({"normal": normal, "offset": off, "members": members})
+        for piece in range(int(comp.max()) + 1 if comp.size else 0):  # each piece a surface of its own
+            planes.append({"normal": normal, "offset": off, "members": cand[comp == piece]})
         tried = np.ones(xyz.shape[0], bool)
         tried[cand] = False
         pool = pool[tried[pool]]
     return planes
 
 
-def bounds_scene(plane: dict, xyz: np.ndarray, idx: np.ndarray, tol: np.ndarray) -> bool:
-    """Nearly all of ``xyz[idx]`` (other than the plane's own points) lies on one side of the plane."""
+def plane_basis(normal: np.ndarray) -> np.ndarray:
+    """[3, 2] orthonormal in-plane axes of a unit normal."""
+    e1 = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(normal, e1)], axis=1)
+
+
+def bounds_scene(plane: dict, xyz: np.ndarray, idx: np.ndarray, tol: np.ndarray, local: np.ndarray) -> bool:
+    """Nearly all of ``xyz[idx]`` (other than the plane's own points) lies on one side of the plane,
+    not counting what lies behind the plane's own piece (inside its footprint: hidden behind it from
+    the side the rest lies on, such as splats a textureless table top scatters below itself)."""
     others = np.setdiff1d(idx, plane["members"], assume_unique=False)
     if others.size == 0:
         return True
     sd = xyz[others] @ plane["normal"] + plane["offset"]
     t = tol[others]
-    pos, neg = float((sd > t).mean()), float((sd < -t).mean())
-    return min(pos, neg) <= BOUNDING_FRAC
+    pos, neg = sd > t, sd < -t
+    far = pos if pos.sum() < neg.sum() else neg
+    if far.any():
+        m = plane["members"]
+        c0 = xyz[m].mean(axis=0)
+        basis = plane_basis(plane["normal"])
+        inside = _footprint((xyz[m] - c0) @ basis, FOOTPRINT_MARGIN * float(np.median(local[m])))
+        hidden = np.zeros_like(far)
+        hidden[far] = inside((xyz[others[far]] - c0) @ basis)
+        far &= ~hidden
+    return float(far.mean()) <= BOUNDING_FRAC
 
 
 # ----------------------------------------------------------------------------------------------
@@ -381,7 +421,7 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
         **plane_args,
     )
     for p in planes:
-        p["bounding"] = bounds_scene(p, xyz, idx, tol)
+        p["bounding"] = bounds_scene(p, xyz, idx, tol, local)
     room = np.full(N, -1, np.int64)
     for k, p in enumerate(q for q in planes if q["bounding"]):
         room[p["members"]] = k
@@ -418,12 +458,20 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
             kept.append(p)
     inner = kept
 
-    # 3. clusters of what is off every support surface; what stands on or hangs below each surface
-    off = idx[(room[idx] < 0) & (support[idx] < 0)]
+    # 3. clusters of what is off every support surface; what stands on or hangs below each surface.
+    # Only densely sampled splats are clustered: a textureless surface (a white table) is often a
+    # sparse cloud of splats scattered in depth that would link everything standing on it
+    dense = np.ones(N, bool)
+    if cfg.geometry_dense > 0:
+        dense = local <= cfg.geometry_dense * s
+    off = idx[(room[idx] < 0) & (support[idx] < 0) & dense[idx]]
     fine = np.full(N, -1, np.int64)
     if off.size:
         fine[off] = _relabel(linked_components(xyz[off], local[off], factors[:1])[0], MIN_CLUSTER)
-    tree = support_tree(xyz, inner, fine, up, local, factors[-1]) if inner else None
+    tree = None
+    if inner:
+        adj = cluster_adjacency(xyz[off], local[off], fine[off], factors[-1])
+        tree = support_tree(xyz, inner, fine, adj, up, local, factors[-1])
 
     # 4. the top level: room surfaces, the largest support groups, the other clusters
     top = np.full(N, -1, np.int64)
@@ -432,7 +480,7 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
         for root in tree["roots"]:
             top[tree["group_members"][root]] = k
             k += 1
-    rest = idx[(room[idx] < 0) & (top[idx] < 0)]
+    rest = idx[(room[idx] < 0) & (top[idx] < 0) & dense[idx]]
     if rest.size:
         comp = _relabel(linked_components(xyz[rest], local[rest], factors[-1:])[0], MIN_CLUSTER)
         top[rest] = np.where(comp >= 0, comp + k, -1)
@@ -441,7 +489,7 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
     if tree is not None:
         for depth, layer in enumerate(tree["layers"]):
             if depth == 0:
-                continue  # the roots are in 'top'
+                continue  # the roots are the segments of 'top'
             lab = np.full(N, -1, np.int64)
             for j, q in enumerate(layer):
                 lab[tree["group_members"][q]] = j
@@ -453,7 +501,7 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
     objs = [np.full(N, -1, np.int64) for _ in factors]
     base = [0] * len(factors)
     for t in range(int(top.max()) + 1 if top.size else 0):
-        members = np.flatnonzero((top == t) & (support < 0))
+        members = np.flatnonzero((top == t) & (support < 0) & dense)
         if members.size < MIN_CLUSTER:
             continue
         for f, comp in enumerate(linked_components(xyz[members], local[members], factors)):
@@ -503,48 +551,54 @@ def _footprint(points2d: np.ndarray, margin: float):
 
 
 def support_tree(
-    xyz, inner: list[dict], clusters: np.ndarray, up: np.ndarray, local: np.ndarray, factor: float
+    xyz,
+    inner: list[dict],
+    fine: np.ndarray,
+    adjacency: list[set],
+    up: np.ndarray,
+    local: np.ndarray,
+    factor: float,
 ):
     """What stands on and hangs below every inner support surface.
 
-    A cluster (``clusters`` int [N], -1: none) *touches* a surface when one of its splats lies within
-    ``factor`` times its own spacing of the surface's splats (or twice that, for sparse contacts:
-    see TOUCH_POINTS); it *stands on* it when it touches it, at least STAND_FRAC of its splats lie
-    above the plane and at least half inside the surface's footprint (the convex hull of its splats
-    in the plane, grown by FOOTPRINT_MARGIN spacings); it *hangs below* it (a table's legs) when it touches it, lies below and at least
-    HANG_FRAC of it inside the footprint. A surface whose object (itself and what hangs below it)
-    stands on another surface is that surface's child. Returns ``objects`` int64 [N] (surface k and
-    what hangs below it: k), ``group_members`` (per surface: its splats, what hangs below it, what
-    stands on it and the groups of its child surfaces), ``roots`` and ``layers`` (surfaces by depth).
+    Clusters (``fine`` int [N], -1: none; ``adjacency``: the clusters each links to at ``factor``)
+    are tested against every surface. What stands on a surface touches it only at its foot (the top
+    of a brick lying on a table does not touch the table), so a cluster stands on it when it does
+    itself, or when it links to a cluster that stands on it and lies above and inside its footprint.
+    A cluster *touches* a surface when one of its splats lies within ``factor`` times its own
+    spacing of the surface's splats (or TOUCH_POINTS within twice that); it *stands on* it when it
+    touches it, at least STAND_FRAC of its splats off the plane lie above it and at least half of
+    them inside the surface's footprint (the convex hull of its splats in the plane, grown by
+    FOOTPRINT_MARGIN spacings); it *hangs below* it (a table's legs) when it touches it, lies below
+    and at least HANG_FRAC of it lies inside the footprint. A surface whose object (itself and what
+    hangs below it) stands on another surface is that surface's child. Returns ``objects`` int64 [N]
+    (surface k and what hangs below it: k), ``group_members`` (per surface: its object, what stands
+    on it and the groups of its child surfaces), ``roots`` and ``layers`` (surfaces by depth).
     """
     from scipy.spatial import cKDTree
 
+    N = xyz.shape[0]
     n_s = len(inner)
-    n_c = int(clusters.max()) + 1 if clusters.size else 0
-    stands = np.zeros((n_c, n_s), bool)
-    hangs = np.zeros((n_c, n_s), bool)
-    plane_stands = np.zeros((n_s, n_s), bool)  # plane i's piece itself stands on plane j
+    n_c = int(fine.max()) + 1 if fine.size else 0
     frames = []
     for p in inner:
         m = p["members"]
         normal = p["normal"] if float(p["normal"] @ up) > 0 else -p["normal"]
         c0 = xyz[m].mean(axis=0)
-        e1 = np.cross(normal, [1.0, 0.0, 0.0] if abs(normal[0]) < 0.9 else [0.0, 1.0, 0.0])
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(normal, e1)
-        basis = np.stack([e1, e2], axis=1)
+        basis = plane_basis(normal)
         lm = float(np.median(local[m]))
         inside = _footprint((xyz[m] - c0) @ basis, FOOTPRINT_MARGIN * lm)
         frames.append((normal, c0, basis, inside, cKDTree(xyz[m]), lm))
-    members_of = [np.flatnonzero(clusters == c) for c in range(n_c)]
+    fine_of = [np.flatnonzero(fine == c) for c in range(n_c)]
 
-    def relation(pts: np.ndarray, j: int) -> tuple[bool, bool]:
+    def relation(pts: np.ndarray, j: int, need_touch: bool = True) -> tuple[bool, bool]:
         normal, c0, basis, inside, tree, lm = frames[j]
-        reach = factor * np.maximum(local[pts], lm)
-        d, _ = tree.query(xyz[pts], k=1, distance_upper_bound=2.0 * float(reach.max()))
-        touch = int((d <= reach).sum()) >= 1 or int((d <= 2.0 * reach).sum()) >= TOUCH_POINTS
-        if not touch:
-            return False, False
+        if need_touch:
+            reach = factor * np.maximum(local[pts], lm)
+            d, _ = tree.query(xyz[pts], k=1, distance_upper_bound=2.0 * float(reach.max()))
+            touch = int((d <= reach).sum()) >= 1 or int((d <= 2.0 * reach).sum()) >= TOUCH_POINTS
+            if not touch:
+                return False, False
         h = (xyz[pts] - c0) @ normal
         tol = local[pts]
         n_off = max(int((np.abs(h) > tol).sum()), 1)  # splats off the plane (not its edge)
@@ -552,38 +606,40 @@ def support_tree(
         within = float(np.mean(inside((xyz[pts] - c0) @ basis)))
         return (above >= STAND_FRAC and within >= 0.5), (below >= STAND_FRAC and within >= HANG_FRAC)
 
-    for c, pts in enumerate(members_of):
-        for j in range(n_s):
-            stands[c, j], hangs[c, j] = relation(pts, j)
+    rel = np.array([[relation(pts, j) for j in range(n_s)] for pts in fine_of], bool).reshape(n_c, n_s, 2)
+    stands, hangs = rel[..., 0].copy(), rel[..., 1]
+    for j in range(n_s):  # grow what stands on j through linked clusters above it
+        todo = list(np.flatnonzero(stands[:, j]))
+        while todo:
+            c = todo.pop()
+            for b in adjacency[c]:
+                if not stands[b, j] and not hangs[b, j] and relation(fine_of[b], j, need_touch=False)[0]:
+                    stands[b, j] = True
+                    todo.append(b)
+    plane_stands = np.zeros((n_s, n_s), bool)  # surface i's own splats stand on surface j
     for i, p in enumerate(inner):
         for j in range(n_s):
             if i != j:
                 plane_stands[i, j] = relation(p["members"], j)[0]
-    # a cluster hanging below several surfaces belongs to the lowest one's object... to the first
-    objects = np.full(xyz.shape[0], -1, np.int64)
-    owner = np.full(n_c, -1, np.int64)
-    for c in range(n_c):
-        js = np.flatnonzero(hangs[c])
-        if js.size:
-            owner[c] = js[0]
+    # the object of a surface: its splats and the fine clusters hanging below it (the first of several)
+    objects = np.full(N, -1, np.int64)
+    owner = np.array([int(np.flatnonzero(h)[0]) if h.any() else -1 for h in hangs], np.int64)
     for j, p in enumerate(inner):
         objects[p["members"]] = j
     for c in range(n_c):
         if owner[c] >= 0:
-            objects[members_of[c]] = owner[c]
-    # surface i is a child of surface j when its object stands on j
+            objects[fine_of[c]] = owner[c]
+    # surface i is a child of surface j when its object stands on j (the highest such j)
     parent = np.full(n_s, -1, np.int64)
     for i in range(n_s):
         on = plane_stands[i].copy()
         for c in np.flatnonzero(owner == i):
             on |= stands[c]
         on[i] = False
-        if on.any():  # the highest surface it stands on: the one whose plane is nearest below
+        if on.any():
             cands = np.flatnonzero(on)
-            hi = [float(frames[j][1] @ up) for j in cands]
-            parent[i] = cands[int(np.argmax(hi))]
-    # break cycles (two surfaces standing on each other): the lower one is the parent
-    for i in range(n_s):
+            parent[i] = cands[int(np.argmax([float(frames[j][1] @ up) for j in cands]))]
+    for i in range(n_s):  # break cycles (two surfaces standing on each other)
         seen, j = {i}, parent[i]
         while j >= 0:
             if j in seen:
@@ -599,8 +655,8 @@ def support_tree(
 
     def gather(j: int) -> np.ndarray:
         parts = [np.flatnonzero(objects == j)]
-        for c in np.flatnonzero(stands[:, j] & (owner < 0)):
-            parts.append(members_of[c])
+        for c in np.flatnonzero(stands[:, j] & (owner < 0)):  # what stands on it (no surface's part)
+            parts.append(fine_of[c])
         for i in kids[j]:
             parts.append(gather(i))
         group_members[j] = np.unique(np.concatenate(parts))
@@ -609,18 +665,23 @@ def support_tree(
     roots = [j for j in range(n_s) if parent[j] < 0]
     for r in roots:
         gather(r)
-    # a cluster standing on two groups' surfaces goes to the first; groups of one layer must not overlap
+    # groups of one depth must not overlap: a cluster standing on two surfaces goes to the first
     layers, frontier = [], list(roots)
     while frontier:
         layers.append(frontier)
         frontier = [i for j in frontier for i in kids[j]]
     for layer in layers:
-        seen = np.zeros(xyz.shape[0], bool)
+        seen = np.zeros(N, bool)
         for j in layer:
             g = group_members[j][~seen[group_members[j]]]
             group_members[j] = g
             seen[g] = True
-    return {"objects": objects, "group_members": group_members, "roots": roots, "layers": layers}
+    return {
+        "objects": objects,
+        "group_members": group_members,
+        "roots": roots,
+        "layers": layers,
+    }
 
 
 # ----------------------------------------------------------------------------------------------

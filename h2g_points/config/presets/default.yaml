@@ -41,6 +41,7 @@ supervision:
   geometry_straddle: 0.8
   geometry_descriptor_weight: 1.0
   geometry_radii: [1.5, 2.0, 3.0]
+  geometry_dense: 3.0
   geometry_plane_tol: 1.0
   geometry_plane_min_frac: 0.02
   geometry_inner_min_frac: 0.15
