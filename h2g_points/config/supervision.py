@@ -97,7 +97,7 @@ class SupervisionConfig:
     """Weight of the depth jumps in the boundary criterion (the colour edges weigh 1)."""
     geometry_crease_weight: float = 1.0
     """Weight of the normal creases in the boundary criterion."""
-    geometry_straddle: float = 0.8
+    geometry_straddle: float = 0.9
     """Image proposals are kept only when this fraction of their pixels with a 3D segment lies in one
     top-level 3D segment (a support surface or a group at the largest radius); 0: keep all."""
     geometry_descriptor_weight: float = 1.0

@@ -224,9 +224,13 @@ def _edge_maps(geometry, cfg) -> dict:
     }
 
 
-def split_at_jumps(sp: np.ndarray, logd: np.ndarray, valid: np.ndarray, jump: float) -> np.ndarray:
+def split_at_jumps(
+    sp: np.ndarray, logd: np.ndarray, valid: np.ndarray, jump: float, min_size: int
+) -> np.ndarray:
     """Superpixels cut where neighbouring pixels differ by more than ``jump`` in log depth (or one has
-    no surface): the 4-connected pieces of each superpixel, numbered 0.. (int64 [h, w])."""
+    no surface): the 4-connected pieces of each superpixel, numbered 0.. (int64 [h, w]). Pieces
+    smaller than ``min_size`` pixels stay with the largest piece of their superpixel (noise in the
+    depth does not shatter a superpixel)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -245,6 +249,16 @@ def split_at_jumps(sp: np.ndarray, logd: np.ndarray, valid: np.ndarray, jump: fl
     c = np.concatenate(cols)
     g = coo_matrix((np.ones(r.size, np.int8), (r, c)), shape=(h * w, h * w))
     _, comp = connected_components(g, directed=False)
+    size = np.bincount(comp)
+    flat_sp = sp.ravel()
+    # the largest piece of every superpixel
+    order = np.lexsort((-size[comp], flat_sp))
+    first = np.ones(order.size, bool)
+    first[1:] = flat_sp[order][1:] != flat_sp[order][:-1]
+    largest = np.zeros(int(flat_sp.max()) + 1, np.int64)
+    largest[flat_sp[order][first]] = comp[order][first]
+    comp = np.where(size[comp] >= min_size, comp, largest[flat_sp])
+    _, comp = np.unique(comp, return_inverse=True)
     return comp.reshape(h, w).astype(np.int64)
 
 
@@ -271,8 +285,8 @@ def builtin_proposals(image: np.ndarray, cfg, geometry=None) -> ProposalSet:
     edges, geo = None, None
     if geometry is not None and getattr(cfg, "geometry_edges", False):
         gm = geometry.resized((h, w))
-        logd = np.where(gm.valid, np.log(np.maximum(gm.depth, 1e-12)), 0.0)
-        sp = split_at_jumps(sp, logd, gm.valid, cfg.geometry_jump)
+        logd = np.where(gm.valid, np.log(np.maximum(gm.depth, 1e-12)), 0.0).astype(np.float32)
+        sp = split_at_jumps(sp, logd, gm.valid, cfg.geometry_jump, max(8, int(h * w * 2e-4)))
         edges = _edge_maps(gm, cfg)
         geo = {
             "depth": cfg.geometry_depth_weight,

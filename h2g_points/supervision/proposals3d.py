@@ -26,7 +26,7 @@ is rendered into each view as masks of the segments' visible, unoccluded parts
 4. **Support surfaces are proposals of their own** (the partition ``support``), never the parent of
    what stands on them: a plane's mask in a view does not hold the objects standing on it. An inner
    support surface together with the object clusters hanging below it (a table top and its legs) is
-   the partition ``supported`` (needs the up direction).
+   the partition ``supported``, what hangs below it alone (the legs) ``hanging``.
 
 Partitions are stored as ``labels`` int32 [P, N] (the segment of every splat, -1: none), with the
 partition names; ``WORK/supervision/geometry/segments3d.npz`` caches them per scene.
@@ -495,8 +495,9 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
                 lab[tree["group_members"][q]] = j
             names.append(f"support_group_{depth}")
             parts.append(lab)
-        names += ["support", "supported"]
-        parts += [support, tree["objects"]]
+        hanging = np.where(support < 0, tree["objects"], -1)  # what hangs below a surface (a table's legs)
+        names += ["support", "supported", "hanging"]
+        parts += [support, tree["objects"], hanging]
     # 5. objects: clusters inside each top-level segment (so that they nest), at every factor
     objs = [np.full(N, -1, np.int64) for _ in factors]
     base = [0] * len(factors)
@@ -734,10 +735,10 @@ def segment_masks(geometry, shape: tuple[int, int], min_area: float, max_area: f
     return props.subset(keep)
 
 
-def straddling(props, top: np.ndarray, keep_frac: float, min_labelled: float = 0.5) -> np.ndarray:
-    """bool [M]: masks of ``props`` that straddle top-level 3D segments -- at least ``min_labelled``
-    of their pixels have a segment in ``top`` (int [h, w], -1: none) and no segment holds
-    ``keep_frac`` of those."""
+def straddling(props, top: np.ndarray, keep_frac: float) -> np.ndarray:
+    """bool [M]: masks of ``props`` that straddle top-level 3D segments: no segment of ``top``
+    (int [h, w]; -1, no segment, counts as one: a textureless table the splats do not hold) holds
+    ``keep_frac`` of their pixels."""
     cells = props.cells.ravel()
     t = top.ravel().astype(np.int64)
     ok = cells >= 0
@@ -746,6 +747,4 @@ def straddling(props, top: np.ndarray, keep_frac: float, min_labelled: float = 0
     hist = np.bincount(cells[ok] * T + (t[ok] + 1), minlength=C * T).reshape(C, T).astype(np.float64)
     per_mask = props.members.astype(np.float64) @ hist  # [M, T]; column 0: no segment
     total = per_mask.sum(axis=1)
-    labelled = per_mask[:, 1:].sum(axis=1)
-    best = per_mask[:, 1:].max(axis=1) if T > 1 else np.zeros_like(total)
-    return (labelled >= min_labelled * np.maximum(total, 1)) & (best < keep_frac * np.maximum(labelled, 1))
+    return per_mask.max(axis=1) < keep_frac * np.maximum(total, 1)

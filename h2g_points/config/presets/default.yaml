@@ -38,7 +38,7 @@ supervision:
   geometry_crease_deg: 30.0
   geometry_depth_weight: 1.0
   geometry_crease_weight: 1.0
-  geometry_straddle: 0.8
+  geometry_straddle: 0.9
   geometry_descriptor_weight: 1.0
   geometry_radii: [1.5, 2.0, 3.0]
   geometry_dense: 3.0
