@@ -68,7 +68,7 @@ LOCAL_NEIGHBOURS = 12
 """Neighbours of a splat's local plane (its normal, the plane hypotheses)."""
 NORMAL_COS = 0.85
 """A plane's inliers have local normals within about 30 degrees of its normal."""
-RANSAC_SAMPLE = 20000
+RANSAC_SAMPLE = 8000
 """Hypotheses are scored on at most this many splats."""
 UP_COS = 0.8
 """An inner support plane faces up when |normal . up| exceeds this (about 37 degrees)."""
@@ -358,17 +358,23 @@ def plane_basis(normal: np.ndarray) -> np.ndarray:
     return np.stack([e1, np.cross(normal, e1)], axis=1)
 
 
-def bounds_scene(plane: dict, xyz: np.ndarray, idx: np.ndarray, tol: np.ndarray, local: np.ndarray) -> bool:
-    """Nearly all of ``xyz[idx]`` (other than the plane's own points) lies on one side of the plane,
-    not counting what lies behind the plane's own piece (inside its footprint: hidden behind it from
-    the side the rest lies on, such as splats a textureless table top scatters below itself)."""
+def bounds_scene(
+    plane: dict, xyz: np.ndarray, idx: np.ndarray, tol: np.ndarray, local: np.ndarray, cameras: np.ndarray
+) -> bool:
+    """The cameras (``cameras`` [V, 3] centres; 90 % of them) are on one side of the plane and nearly
+    all of ``xyz[idx]`` (other than the plane's own points) too, not counting what lies behind the
+    plane's own piece (inside its footprint: hidden behind it, such as the splats a textureless
+    table top scatters below itself)."""
+    cs = cameras @ plane["normal"] + plane["offset"]
+    side = float(np.mean(cs > 0))
+    if 0.1 < side < 0.9:
+        return False
     others = np.setdiff1d(idx, plane["members"], assume_unique=False)
     if others.size == 0:
         return True
     sd = xyz[others] @ plane["normal"] + plane["offset"]
     t = tol[others]
-    pos, neg = sd > t, sd < -t
-    far = pos if pos.sum() < neg.sum() else neg
+    far = sd < -t if side >= 0.9 else sd > t
     if far.any():
         m = plane["members"]
         c0 = xyz[m].mean(axis=0)
@@ -398,6 +404,7 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
     s = cloud_spacing(xyz[idx], rng) if idx.size else 1.0
     idx = idx[sc[idx].max(axis=1) <= HUGE_FOOTPRINT * s]
     up = up_direction(views)
+    cameras = np.array([np.asarray(v.center, np.float64) for v in views]).reshape(-1, 3)
     n_use = int(idx.size)
     factors = sorted(cfg.geometry_radii)
     # every splat's own spacing (distance to its 4th nearest, at least s) and local plane; its plane
@@ -421,7 +428,7 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
         **plane_args,
     )
     for p in planes:
-        p["bounding"] = bounds_scene(p, xyz, idx, tol, local)
+        p["bounding"] = bounds_scene(p, xyz, idx, tol, local, cameras)
     room = np.full(N, -1, np.int64)
     for k, p in enumerate(q for q in planes if q["bounding"]):
         room[p["members"]] = k

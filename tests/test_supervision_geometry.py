@@ -1,0 +1,420 @@
+"""Supervision that sees geometry (issue 13): per-view depth and normals, the 3D segmentation of the
+splats, geometric proposals, descriptors and the cues' bookkeeping in supervise_scene."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from h2g_points.config import load_config
+from h2g_points.errors import InputError
+from h2g_points.splats import Splats
+from h2g_points.supervision.geometry import (
+    ViewGeometry,
+    depth_jumps,
+    normal_creases,
+    render_view_geometry,
+    visible_segments,
+    working_size,
+)
+from h2g_points.supervision.leaves import ProposalSet
+from h2g_points.supervision.proposals3d import (
+    Segmentation3D,
+    linked_components,
+    ransac_plane,
+    segment_splats,
+    straddling,
+    top_level_map,
+)
+
+
+class Cam:
+    """A pinhole view as the scene's View offers it (what the geometry code reads)."""
+
+    def __init__(self, eye, target, width=96, height=72, f=80.0, up=(0.0, 0.0, 1.0)):
+        eye, target = np.asarray(eye, float), np.asarray(target, float)
+        z = target - eye
+        z /= np.linalg.norm(z)
+        x = np.cross(z, np.asarray(up, float))
+        if np.linalg.norm(x) < 1e-9:
+            x = np.array([1.0, 0.0, 0.0])
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)  # image down
+        R = np.stack([x, y, z])
+        self.cam_from_world = np.eye(4)
+        self.cam_from_world[:3, :3] = R
+        self.cam_from_world[:3, 3] = -R @ eye
+        self.world_from_cam = np.linalg.inv(self.cam_from_world)
+        self.center = eye
+        self.width, self.height = width, height
+        self.K = np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
+
+
+def splats_from_points(xyz: np.ndarray, scale: float, normals: np.ndarray | None = None) -> Splats:
+    """Opaque flat splats at ``xyz`` (flat along ``normals`` when given, else round)."""
+    n = xyz.shape[0]
+    quats = torch.zeros(n, 4)
+    quats[:, 0] = 1.0
+    scales = torch.full((n, 3), float(scale))
+    if normals is not None:  # rotate the z axis onto the normal, z the thin axis
+        nz = torch.as_tensor(normals, dtype=torch.float32)
+        axis = torch.cross(torch.tensor([0.0, 0.0, 1.0]).expand_as(nz), nz, dim=1)
+        s = axis.norm(dim=1, keepdim=True)
+        c = nz[:, 2:3]
+        half = torch.atan2(s, c) / 2
+        axis = torch.where(s > 1e-8, axis / s.clamp_min(1e-8), torch.tensor([1.0, 0.0, 0.0]))
+        quats = torch.cat([torch.cos(half), axis * torch.sin(half)], dim=1)
+        scales[:, 2] = scale * 0.1
+    return Splats(
+        means=torch.as_tensor(xyz, dtype=torch.float32),
+        quats=quats,
+        scales=scales,
+        opacities=torch.full((n,), 0.95),
+        colors=torch.full((n, 3), 0.5),
+    )
+
+
+def grid(x0, x1, y0, y1, step, z=None, axis="z"):
+    a, b = np.meshgrid(np.arange(x0, x1 + 1e-9, step), np.arange(y0, y1 + 1e-9, step))
+    a, b = a.ravel(), b.ravel()
+    c = np.full_like(a, 0.0 if z is None else z)
+    if axis == "z":
+        return np.stack([a, b, c], 1)
+    if axis == "y":
+        return np.stack([a, c, b], 1)
+    return np.stack([c, a, b], 1)
+
+
+def box(cx, cy, z0, sx, sy, sz, step):
+    """Points on the five visible faces of an axis-aligned box standing at height z0."""
+    faces = [
+        grid(cx - sx, cx + sx, cy - sy, cy + sy, step, z0 + sz),
+        grid(cx - sx, cx + sx, z0, z0 + sz, step, cy - sy, "y"),
+        grid(cx - sx, cx + sx, z0, z0 + sz, step, cy + sy, "y"),
+        grid(cy - sy, cy + sy, z0, z0 + sz, step, cx - sx, "x"),
+        grid(cy - sy, cy + sy, z0, z0 + sz, step, cx + sx, "x"),
+    ]
+    return np.concatenate(faces)
+
+
+def room_scene(rng):
+    """A floor with a table (top + four legs) holding a box, and a free box on the floor.
+
+    Returns the points and their labels: 0 floor, 1 table top, 2 legs, 3 box on the table, 4 free box.
+    """
+    floor = grid(-2.0, 2.0, -2.0, 2.0, 0.05)
+    top = grid(-0.5, 0.5, -0.3, 0.3, 0.025, 0.7)
+    legs = np.concatenate(
+        [box(x, y, 0.0, 0.02, 0.02, 0.68, 0.02) for x in (-0.45, 0.45) for y in (-0.25, 0.25)]
+    )
+    on_table = box(0.1, 0.0, 0.7, 0.1, 0.1, 0.2, 0.02)
+    free = box(1.2, 0.9, 0.0, 0.15, 0.15, 0.4, 0.025)
+    parts = [floor, top, legs, on_table, free]
+    xyz = np.concatenate(parts)
+    xyz = xyz + rng.normal(scale=0.002, size=xyz.shape)
+    labels = np.concatenate([np.full(len(p), i) for i, p in enumerate(parts)])
+    return xyz, labels
+
+
+def orbit(n=8, radius=3.0, z=1.8, **kw):
+    return [
+        Cam((radius * np.cos(a), radius * np.sin(a), z), (0.0, 0.0, 0.5), **kw)
+        for a in np.linspace(0, 2 * np.pi, n, endpoint=False)
+    ]
+
+
+def geometry_cfg(*sets):
+    return load_config(overrides=list(sets)).supervision
+
+
+# ----------------------------------------------------------------------------------------------
+# per-view geometry
+
+
+@pytest.mark.parametrize("mode", ["depth", "splats"])
+def test_a_plane_renders_its_depth_and_its_normal(mode, one_thread):
+    xyz = grid(-2, 2, -2, 2, 0.04, 0.0)
+    sp = splats_from_points(xyz, 0.03, normals=np.tile([0.0, 0.0, 1.0], (len(xyz), 1)))
+    cam = Cam((0.3, 0.2, 2.0), (0.3, 0.2, 0.0), up=(0.0, 1.0, 0.0))  # looking straight down
+    g = render_view_geometry(sp, cam, 72, 96, normals=mode)
+    assert g.valid.mean() > 0.95
+    inner = g.valid.copy()
+    inner[:4], inner[-4:], inner[:, :4], inner[:, -4:] = False, False, False, False
+    assert np.allclose(g.depth[inner], 2.0, atol=0.02)
+    assert np.allclose(g.points[inner][:, 2], 0.0, atol=0.02)
+    cos = g.normals[inner] @ np.array([0.0, 0.0, 1.0])  # facing the camera above
+    assert np.median(cos) > 0.98 and (cos > 0.9).mean() > 0.95
+
+
+def test_depth_jumps_are_relative_and_creases_find_edges():
+    h, w = 20, 30
+    depth = np.full((h, w), 2.0, np.float32)
+    depth[:, 15:] = 3.0  # a 40 % jump in depth
+    normals = np.zeros((h, w, 3), np.float32)
+    normals[..., 2] = 1.0
+    normals[10:, :, :] = (1.0, 0.0, 0.0)  # a right-angle crease between rows 9 and 10
+    g = ViewGeometry(
+        depth, np.ones((h, w), bool), normals, np.zeros((h, w, 3), np.float32), np.zeros((0, h, w))
+    )
+    j = depth_jumps(g)
+    assert j[:, 14:16].min() > 0.3 and j[:, :12].max() < 1e-6 and j[:, 18:].max() < 1e-6
+    far = ViewGeometry(depth * 10, g.valid, normals, g.points, g.segments)  # relative: the same at 10x
+    assert np.allclose(depth_jumps(far), j, atol=1e-5)
+    c = normal_creases(g)
+    assert c[9:11].min() > 0.99 and c[:8].max() < 1e-6 and c[12:].max() < 1e-6
+
+
+def test_visible_segments_take_the_majority_of_the_weight():
+    labels = np.array([[0, 0, 1, -1]])  # one partition over 4 splats
+    ids = np.array([[[0, 2, -1], [2, 3, 1], [3, -1, -1]]])  # 1 x 3 pixels, K = 3
+    weights = np.array([[[0.5, 0.4, 0.0], [0.3, 0.3, 0.35], [0.9, 0.0, 0.0]]])
+    seg = visible_segments(labels, ids, weights, np.ones((1, 3), bool))
+    # pixel 0: segment 0 holds 0.5 of 0.9; pixel 1: no segment holds half; pixel 2: splat 3 has none
+    assert seg.tolist() == [[[0, -1, -1]]]
+
+
+def test_working_size_follows_the_builtin_proposals():
+    cfg = geometry_cfg("supervision.builtin_work_side=400")
+    assert working_size(600, 800, cfg) == (300, 400)
+    assert working_size(120, 160, cfg) == (120, 160)
+    assert working_size(600, 800, geometry_cfg("supervision.max_side=200")) == (150, 200)
+
+
+# ----------------------------------------------------------------------------------------------
+# the 3D segmentation
+
+
+def test_ransac_finds_a_sparse_plane_beside_a_dense_object():
+    rng = np.random.default_rng(0)
+    wall = grid(0, 4, 0, 2.5, 0.15, 0.0, "y") + rng.normal(scale=0.03, size=(1, 3))
+    blob = rng.normal(scale=0.2, size=(3000, 3)) + (2.0, 1.0, 1.0)
+    xyz = np.concatenate([wall, blob])
+    from h2g_points.supervision.proposals3d import local_frames
+
+    centres, normals, d4 = local_frames(xyz)
+    normal, off, inl = ransac_plane(xyz, 1.0 * d4, normals, centres, rng)
+    assert abs(normal[1]) > 0.99 and abs(off) < 0.05
+    assert inl[: len(wall)].mean() > 0.9 and inl[len(wall) :].mean() < 0.05
+
+
+def test_linked_components_judge_a_link_by_the_denser_side_and_nest():
+    line_a = np.stack([np.arange(0, 1, 0.01), np.zeros(100), np.zeros(100)], 1)  # dense, spacing 0.01
+    line_b = line_a + (1.05, 0, 0)  # a gap of 0.06 to the first line
+    sparse = np.stack([np.arange(0, 2, 0.1), np.full(20, 0.5), np.zeros(20)], 1)
+    xyz = np.concatenate([line_a, line_b, sparse])
+    local = np.concatenate([np.full(200, 0.01), np.full(20, 0.1)])
+    small, big = linked_components(xyz, local, [2.0, 8.0])
+    assert len(np.unique(small[:100])) == 1 and small[0] != small[100]  # the gap needs 6 spacings
+    assert big[0] == big[100]
+    assert len(np.unique(small[200:])) == 1 and small[200] != small[0]  # sparse: 0.1 apart, links
+    for a in np.unique(small):  # nested: a small component lies inside one big component
+        assert len(np.unique(big[small == a])) == 1
+
+
+def test_segmentation_keeps_the_table_with_what_stands_on_it_apart_from_a_free_object():
+    rng = np.random.default_rng(1)
+    xyz, truth = room_scene(rng)
+    sp = splats_from_points(xyz, 0.02)
+    seg = segment_splats(sp, orbit(), geometry_cfg())
+    names = seg.names
+    room = seg.labels[names.index("room")]
+    top = seg.labels[names.index("top")]
+    assert (room[truth == 0] >= 0).mean() > 0.95 and (room[truth > 0] >= 0).mean() < 0.05
+    table_group = [np.bincount(top[truth == k][top[truth == k] >= 0]).argmax() for k in (1, 2, 3)]
+    assert len(set(table_group)) == 1, table_group  # top, legs and the box on it: one group
+    free = top[truth == 4]
+    assert (free >= 0).mean() > 0.9 and np.bincount(free[free >= 0]).argmax() != table_group[0]
+    sup = seg.labels[names.index("support")]
+    assert (sup[truth == 1] >= 0).mean() > 0.9 and (sup[truth == 3] >= 0).mean() < 0.1
+    hanging = seg.labels[names.index("hanging")]
+    assert (hanging[truth == 2] >= 0).mean() > 0.8 and (hanging[truth == 3] >= 0).mean() < 0.05
+    for name in names:  # every other partition nests inside the top level
+        if name.startswith("object_f"):
+            lab = seg.labels[names.index(name)]
+            for s in np.unique(lab[lab >= 0]):
+                assert len(np.unique(top[lab == s])) == 1
+    assert seg.info["cpu_seconds"] < 30
+
+
+def test_segmentation_round_trips_through_its_file(tmp_path):
+    seg = Segmentation3D(np.array([[0, 1, -1]], np.int32), ["room"], {"spacing": 0.1})
+    seg.save(tmp_path / "s.npz")
+    back = Segmentation3D.load(tmp_path / "s.npz")
+    assert back.labels.tolist() == [[0, 1, -1]] and back.names == ["room"] and back.info == {"spacing": 0.1}
+
+
+def test_rendered_segments_are_the_visible_parts(one_thread):
+    rng = np.random.default_rng(1)
+    xyz, truth = room_scene(rng)
+    sp = splats_from_points(xyz, 0.02)
+    seg = segment_splats(sp, orbit(), geometry_cfg())
+    cam = orbit(n=1, width=160, height=120)[0]
+    g = render_view_geometry(sp, cam, 120, 160, segmentation=seg)
+    top = top_level_map(g)
+    assert top.shape == (120, 160) and g.valid.mean() > 0.3 and (top[g.valid] >= 0).mean() > 0.9
+    # the pixels where the box standing on the table is seen belong to the table's group
+    table_id = np.bincount(seg.labels[seg.names.index("top")][truth == 1].clip(0)).argmax()
+    box_lab = np.where(truth == 3, 0, -1)[None].astype(np.int32)
+    box_px = visible_segments(box_lab, *_topk(sp, cam), g.valid)[0] == 0
+    assert box_px.sum() > 20
+    assert (g.segments[seg.names.index("top")][box_px] == table_id).mean() > 0.9
+
+
+def _topk(sp, cam):
+    from h2g_points.render import rasterize
+    from h2g_points.train.views import camera_tensors
+
+    camt, K = camera_tensors(cam, 160, 120, dtype=torch.float64)
+    out = rasterize(
+        sp.means, sp.quats, sp.scales, sp.opacities, torch.ones(len(sp), 1), camt, K, 160, 120, top_k=4
+    )
+    return out.ids.numpy(), out.weights.numpy()
+
+
+# ----------------------------------------------------------------------------------------------
+# proposals
+
+
+def test_proposal_sets_concatenate_and_subset():
+    a = np.zeros((3, 4, 5), bool)
+    a[0, :2] = True
+    a[1, :, :2] = True
+    a[2, 3, 4] = True
+    b = np.zeros((2, 4, 5), bool)
+    b[0, 1:3, 1:4] = True
+    b[1] = True
+    joined = ProposalSet.from_masks(a).concat(ProposalSet.from_masks(b))
+    assert np.array_equal(joined.masks(), np.concatenate([a, b]))
+    sub = joined.subset(np.array([True, False, False, True, False]))
+    assert np.array_equal(sub.masks(), np.concatenate([a, b])[[0, 3]])
+    with pytest.raises(InputError):
+        ProposalSet.from_masks(a).concat(ProposalSet.from_masks(np.zeros((1, 2, 2), bool)))
+
+
+def test_straddling_masks_cover_two_top_segments():
+    top = np.full((4, 10), -1)
+    top[:, :5] = 0
+    top[:, 5:8] = 1
+    masks = np.zeros((3, 4, 10), bool)
+    masks[0, :, :5] = True  # inside segment 0
+    masks[1, :, 3:7] = True  # half and half
+    masks[2, :, 8:] = True  # no segment: a textureless table counts as one segment
+    assert straddling(ProposalSet.from_masks(masks), top, 0.9).tolist() == [False, True, False]
+
+
+def test_builtin_proposals_do_not_merge_across_a_depth_jump(one_thread):
+    from h2g_points.supervision.proposals import builtin_proposals
+
+    h, w = 60, 80
+    img = np.full((h, w, 3), 120, np.uint8)  # one colour everywhere: colour alone sees one region
+    img += np.random.default_rng(0).integers(0, 6, (h, w, 3), dtype=np.uint8)
+    depth = np.full((h, w), 2.0, np.float32)
+    depth[:, 40:] = 3.0
+    normals = np.zeros((h, w, 3), np.float32)
+    normals[..., 2] = 1.0
+    g = ViewGeometry(
+        depth, np.ones((h, w), bool), normals, np.zeros((h, w, 3), np.float32), np.zeros((0, h, w))
+    )
+    cfg = geometry_cfg("supervision.geometry_jump_agree=1.0", "supervision.builtin_max_area=1.0")
+    masks = builtin_proposals(img, cfg, g).masks()
+    across = masks[:, :, :38].any(axis=(1, 2)) & masks[:, :, 42:].any(axis=(1, 2))
+    assert masks.shape[0] >= 2 and not across.any()
+    plain = builtin_proposals(img, cfg).masks()  # without the geometry some mask spans both halves
+    assert (plain[:, :, :38].any(axis=(1, 2)) & plain[:, :, 42:].any(axis=(1, 2))).any()
+
+
+def test_geometric_descriptors_separate_objects_of_one_colour():
+    from h2g_points.supervision.descriptors import builtin_descriptors, geometry_statistics
+
+    h, w = 20, 96
+    img = np.full((h, w, 3), 90, np.uint8)
+    labels = np.full((h, w), -1, np.int32)
+    for a in range(8):  # eight leaves in a row, one colour; every other one 5 units further back
+        labels[4:16, a * 12 + 1 : a * 12 + 11] = a
+    pts = np.zeros((h, w, 3), np.float32)
+    pts[..., 0] = np.arange(w)[None] / 10.0
+    pts[..., 2] = np.where((np.arange(w) // 12) % 2 == 1, 5.0, 0.0)[None]
+    normals = np.zeros((h, w, 3), np.float32)
+    normals[..., 2] = 1.0
+    g = ViewGeometry(
+        np.full((h, w), 2.0, np.float32), np.ones((h, w), bool), normals, pts, np.zeros((0, h, w))
+    )
+    stats = geometry_statistics(labels, 8, g)
+    assert stats.shape == (8, 10) and np.allclose(stats[:, :3], [0, 0, 1])
+    assert np.allclose(stats[1::2, 6] - stats[::2, 6], 5.0)
+    same = (np.arange(8)[:, None] % 2) == (np.arange(8)[None] % 2)
+    off = ~np.eye(8, dtype=bool)
+
+    def gap(z):  # mean affinity of leaves at one depth minus that of leaves at two depths
+        W = z @ z.T
+        return W[same & off].mean() - W[~same].mean()
+
+    z0 = builtin_descriptors(img, labels, 8)
+    z1 = builtin_descriptors(img, labels, 8, g, 1.0)
+    assert np.allclose(np.linalg.norm(z1, axis=1), 1.0, atol=1e-5)
+    assert gap(z0) < 0.0 and gap(z1) > 0.6  # measured: -0.33 without, 0.75 with the geometry
+
+
+def test_geometry_config_keys_are_checked():
+    for key, bad in (
+        ("geometry_jump", 0),
+        ("geometry_straddle", 1.5),
+        ("geometry_radii", "[]"),
+        ("geometry_dense", -1),
+        ("geometry_normals", "mesh"),
+    ):
+        with pytest.raises(InputError, match=key):
+            load_config(overrides=[f"supervision.{key}={bad}"])
+
+
+# ----------------------------------------------------------------------------------------------
+# supervise_scene: cues, cache and fallback
+
+
+@pytest.fixture(scope="module")
+def synth_scene(tmp_path_factory):
+    synth = pytest.importorskip("h2g_points.scene.synth")
+    d = tmp_path_factory.mktemp("synth") / "scene"
+    synth.make_synthetic_scene(d, preset="tabletop", seed=0, views=3, size=(160, 120))
+    return d
+
+
+def test_supervise_scene_falls_back_then_uses_the_fitted_splats(synth_scene, tmp_path, capfd):
+    from h2g_points.layout import WorkDir
+    from h2g_points.scene import init_splats, load_scene
+    from h2g_points.supervision.pipeline import load_supervision, supervise_scene
+
+    cfg = load_config(overrides=["supervision.workers=0", "num_threads=1"])
+    work = WorkDir(tmp_path / "work")
+    paths = supervise_scene(synth_scene, work.root, cfg)
+    err = capfd.readouterr().err
+    assert "no fitted splats" in err and "image-only" in err and len(err.strip().splitlines()) == 1
+    first = load_supervision(paths[0])
+    assert first.settings["cues"]["geometry"] is False and first.stats["geometry"] is False
+    meta = json.loads(work.meta_file.read_text())["supervision"]
+    assert meta["cues"]["geometry"] is False
+
+    scene = load_scene(synth_scene, cfg.scene)
+    init_splats(scene, cfg.scene, seed=0).save(work.splats_file)  # a cloud over the surfaces
+    paths = supervise_scene(synth_scene, work.root, cfg)
+    assert "no fitted splats" not in capfd.readouterr().err
+    sup = load_supervision(paths[0])
+    assert sup.settings_hash != first.settings_hash  # the cues changed: recomputed
+    cues = sup.settings["cues"]
+    assert cues["geometry"] and cues["proposals3d"] and cues["descriptors"] and len(cues["splats"]) == 16
+    assert sup.stats["geometry"] and sup.stats["proposals3d"] > 0
+    assert (work.supervision_dir / "geometry" / "segments3d.npz").exists()
+    meta = json.loads(work.meta_file.read_text())["supervision"]
+    assert meta["cues"] == cues and meta["segments3d"]["splats"] == len(init_splats(scene, cfg.scene))
+    preview = (work.preview_dir / f"{scene.views[0].stem}.png").stat().st_size
+    assert preview > 0
+    mtime = paths[0].stat().st_mtime_ns
+    supervise_scene(synth_scene, work.root, cfg)  # unchanged: reused
+    assert paths[0].stat().st_mtime_ns == mtime
+    # switching a cue off is another supervision
+    off = load_config(overrides=["supervision.workers=0", "num_threads=1", "supervision.geometry=false"])
+    supervise_scene(synth_scene, work.root, off)
+    assert load_supervision(paths[0]).settings["cues"] == {"geometry": False}
