@@ -49,6 +49,8 @@ BOUNDING_FRAC = 0.03
 """A plane bounds the scene when at most this fraction of the other splats lies on its far side."""
 MIN_CLUSTER = 20
 """Clusters with fewer splats are noise (label -1)."""
+BORDER_REACH = 2.0
+"""A sparse splat joins the segments of its nearest dense splat within this many of its spacings."""
 LINK_NEIGHBOURS = 32
 """Link candidates per splat in the clustering (its nearest neighbours)."""
 STAND_FRAC = 0.8
@@ -493,6 +495,11 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
         top[rest] = np.where(comp >= 0, comp + k, -1)
     names = ["room", "top"]
     parts = [room, top]
+    grounded = _grounded(xyz, top, room, local, factors[-1])
+    scene_groups = _joined_tops(xyz, top, grounded, dense & (room < 0), local, factors[-1])
+    if scene_groups is not None:
+        names.insert(1, "scene")
+        parts.insert(1, scene_groups)
     if tree is not None:
         for depth, layer in enumerate(tree["layers"]):
             if depth == 0:
@@ -519,6 +526,21 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
     for f, lab in zip(factors, objs):
         names.append(f"object_f{f:g}")
         parts.append(lab)
+    # the sparse splats off the surfaces join the segments of their nearest dense splat when it is
+    # within reach (DBSCAN's border points: they join a cluster but never link two) -- segments that
+    # stand on a bounding surface excepted: there the sparse splats around them are the room's
+    sparse = idx[~dense[idx] & (room[idx] < 0) & (support[idx] < 0)]
+    core = idx[dense[idx] & (top[idx] >= 0)]
+    core = core[~grounded[top[core]]] if grounded.size else core
+    if sparse.size and core.size:
+        from scipy.spatial import cKDTree
+
+        d, j = cKDTree(xyz[core]).query(xyz[sparse], k=1)
+        near = d <= BORDER_REACH * local[core[np.minimum(j, core.size - 1)]]
+        src, dst = core[j[near]], sparse[near]
+        for name, lab in zip(names, parts):
+            if name not in ("room", "support"):
+                lab[dst] = np.where(lab[dst] < 0, lab[src], lab[dst])
 
     labels = np.stack(parts).astype(np.int32)
     info = {
@@ -536,6 +558,50 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
         "cpu_seconds": time.process_time() - t0,
     }
     return Segmentation3D(labels=labels, names=names, info=info)
+
+
+def _grounded(xyz, top, room, local, factor) -> np.ndarray:
+    """bool [segments of ``top``]: the segment touches a surface bounding the scene (a floor)."""
+    from scipy.spatial import cKDTree
+
+    n_top = int(top.max()) + 1 if top.size else 0
+    grounded = np.zeros(n_top, bool)
+    on_room = np.flatnonzero(room >= 0)
+    if on_room.size:
+        tree = cKDTree(xyz[on_room])
+        for t in range(n_top):
+            pts = np.flatnonzero(top == t)
+            if pts.size:
+                reach = factor * local[pts]
+                d, _ = tree.query(xyz[pts], k=1, distance_upper_bound=float(reach.max()))
+                grounded[t] = bool((d <= reach).any())
+    return grounded
+
+
+def _joined_tops(xyz, top, grounded, pool, local, factor) -> np.ndarray | None:
+    """Top-level segments that do not stand on a surface bounding the scene, joined where they link
+    (two bricks side by side with tools across them, on a table the splats do not hold): int64 [N],
+    or None when nothing is joined. Segments touching a bounding surface stay apart (a chair beside
+    a table both stand on the floor)."""
+    n_top = grounded.shape[0]
+    if n_top < 2:
+        return None
+    free = np.flatnonzero(pool & (top >= 0) & ~grounded[np.maximum(top, 0)])
+    if free.size == 0:
+        return None
+    comp = linked_components(xyz[free], local[free], [factor])[0]
+    out = top.copy()
+    joined = False
+    for c in np.unique(comp):
+        tops = np.unique(top[free[comp == c]])
+        if tops.size > 1:
+            out[np.isin(top, tops)] = n_top + int(c)
+            joined = True
+    if not joined:
+        return None
+    _, inv = np.unique(out, return_inverse=True)
+    inv = inv.reshape(-1) - (1 if (out < 0).any() else 0)
+    return np.where(out >= 0, inv, -1).astype(np.int64)
 
 
 def _footprint(points2d: np.ndarray, margin: float):
@@ -703,7 +769,7 @@ def top_level_map(geometry) -> np.ndarray | None:
     if "room" not in names or "top" not in names:
         return None
     room = geometry.segments[names.index("room")].astype(np.int64)
-    top = geometry.segments[names.index("top")].astype(np.int64)
+    top = geometry.segments[names.index("scene" if "scene" in names else "top")].astype(np.int64)
     base = max(int(room.max()) + 1, 0) if room.size else 0
     return np.where(room >= 0, room, np.where(top >= 0, top + base, -1)).astype(np.int32)
 
