@@ -222,6 +222,9 @@ def run_one(args, preset: str, seed: int) -> list[dict]:
     for prop in args.proposals:
         cfg_p = load_config(args.config, [*common, f"supervision.proposals={prop}"])
         sup = WorkDir(base / prop / "supervision_work")
+        if not sup.splats_file.exists():  # the supervision sees the fitted splats (issue 13), as in `run`
+            sup.colour_dir.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(colour.splats_file, sup.splats_file)
         supervise_scene(scene, sup.root, cfg_p)
         rows.append(
             {

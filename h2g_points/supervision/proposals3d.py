@@ -1,35 +1,49 @@
 """3D proposals from the colour stage's fitted splats, consistent across views by construction.
 
-The splat cloud is segmented once per scene (:func:`segment_splats`); every partition of the result
-is rendered into each view as masks of the segments' visible, unoccluded parts
-(:func:`~h2g_points.supervision.geometry.visible_segments`) and added to the view's proposals.
+The splat cloud is segmented once per scene (:func:`segment_splats`) into *partitions* (each a
+label per splat); every partition is rendered into each view as the masks of its segments' visible,
+unoccluded parts (:func:`~h2g_points.supervision.geometry.visible_segments`) and the masks join
+the view's proposals (:func:`segment_masks`). scipy only (KD-trees, sparse graphs, Delaunay).
 
-1. **Cloud and unit.** Splats with opacity >= ``MIN_OPACITY`` and a finite, not huge footprint.
-   The unit of every distance is the cloud's spacing ``s``: the lower quartile of the distances of
-   the splats to their 4th nearest neighbour, the spacing where the cloud is dense (scenes from
-   COLMAP have no metric scale).
-2. **Support planes** (RANSAC): the plane with the most splats within ``geometry_plane_tol`` times
-   their own spacing (at least ``s``; hypotheses: least-squares planes of the neighbourhoods of
-   random splats, refined by a least-squares fit of the inliers);
-   of its inliers only the connected pieces (radius 2 s) with at least ``geometry_plane_min_frac``
-   of the cloud are kept; repeated on the rest, at most ``geometry_max_planes`` times. A plane with
-   (nearly) the whole cloud on one side (all but ``BOUNDING_FRAC``) bounds the scene: a floor, a
-   wall, a ceiling, the table a scanned object stands on. Inside each group (step 3) the same search
-   with ``geometry_inner_min_frac`` of the group finds inner support surfaces (a table top, the top
-   of a brick) -- when the cameras tell which way is up (their mean image-down direction), only
-   those facing up.
-3. **Clusters.** The splats off the bounding planes, connected at each radius of
-   ``geometry_radii`` (times ``s``; single linkage on a voxel grid), are the *groups* (a table with
-   what stands on it); the splats off every support plane, at the same radii, are the *objects*.
-   Single linkage nests: a cluster at a smaller radius lies inside one at a larger radius, so the
-   radii give nested proposals. Clusters of fewer than ``MIN_CLUSTER`` splats are noise.
-4. **Support surfaces are proposals of their own** (the partition ``support``), never the parent of
-   what stands on them: a plane's mask in a view does not hold the objects standing on it. An inner
-   support surface together with the object clusters hanging below it (a table top and its legs) is
-   the partition ``supported``, what hangs below it alone (the legs) ``hanging``.
+1. **Cloud and unit.** Splats with opacity >= MIN_OPACITY and a footprint under HUGE_FOOTPRINT
+   spacings. The unit of distance is the cloud's spacing ``s``: the lower quartile of the splats'
+   distances to their 4th nearest neighbour (the spacing where the cloud is dense; COLMAP scenes
+   have no metric scale). Every splat has its own spacing (that distance, at least ``s``) and a
+   local plane (least squares over its 12 nearest splats).
+2. **Support planes** (RANSAC): hypotheses are the local planes of random splats; a plane's inliers
+   lie within ``geometry_plane_tol`` of their own spacings of it and have local normals within ~30
+   degrees of its normal; the best hypotheses are refined by least squares on their inliers. Every
+   connected piece of the winner's inliers with at least ``geometry_plane_min_frac`` of the cloud
+   is a surface of its own; the search repeats on the rest (``geometry_max_planes``). A surface
+   *bounds the scene* (a floor, a wall) when the cameras are on one side of it and nearly all splats
+   too (BOUNDING_FRAC), not counting those hidden behind its piece: partition ``room``.
+3. **Support surfaces inside.** Up is minus the cameras' mean image-down axis. Up-facing planes that
+   do not bound the scene, and those found inside each cluster of what is off the room (at least
+   ``geometry_inner_min_frac`` of the cluster: a table top, a chair's seat, the top of a brick),
+   are the inner support surfaces: partition ``support``. They are proposals of their own, never
+   the parent of what stands on them (a surface's mask does not hold the objects standing on it).
+4. **Clusters.** Splats off every surface and densely sampled (own spacing at most
+   ``geometry_dense`` times ``s``: a textureless surface is a sparse scatter of splats in depth that
+   would link everything) are linked when closer than a factor of ``geometry_radii`` times the
+   smaller of their two spacings (single linkage; a link is judged by the denser side, and the
+   components of a smaller factor nest inside those of a larger one).
+5. **Support tree** (:func:`support_tree`). A cluster *hangs below* a surface when it touches it, lies
+   below it and inside its footprint (a table's legs): the surface and what hangs below it are an
+   object (partition ``supported``; what hangs alone: ``hanging``). A cluster *stands on* a surface
+   when it touches it from above inside the footprint, or links to a cluster standing on it and lies
+   above it and inside its footprint; a surface whose object stands on another surface is that
+   one's child. A root surface's group -- its object, what stands on it and its children's groups
+   (a table with everything on it) -- is a segment of the top level (partition ``top``); the other
+   clusters at the largest factor are the rest of it; deeper groups are ``support_group_<depth>``.
+6. **Scene groups.** Top-level segments that touch no bounding surface and link to each other are
+   joined (partition ``scene``: two bricks with tools across them, on a white table the splats do
+   not hold); segments standing on the floor stay apart (a chair beside a table). The sparse splats
+   of those free segments join them as border points (BORDER_REACH).
+7. **Objects**: the clusters inside each top-level segment at every factor (``object_f<factor>``).
 
-Partitions are stored as ``labels`` int32 [P, N] (the segment of every splat, -1: none), with the
-partition names; ``WORK/supervision/geometry/segments3d.npz`` caches them per scene.
+The top-level map of a view (:func:`top_level_map`: ``room`` then ``scene``/``top``) is what
+:func:`straddling` tests the image's own proposals against. ``WORK/supervision/geometry/segments3d.npz``
+caches the segmentation per scene.
 """
 
 from __future__ import annotations
