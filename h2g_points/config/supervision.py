@@ -98,13 +98,17 @@ class SupervisionConfig:
     geometry_crease_weight: float = 1.0
     """Weight of the normal creases in the boundary criterion."""
     geometry_straddle: float = 0.9
-    """Image proposals are kept only when this fraction of their pixels with a 3D segment lies in one
-    top-level 3D segment (a support surface or a group at the largest radius); 0: keep all."""
+    """'builtin' proposals with the 3D proposals on: an image proposal is kept only when this fraction
+    of its pixels lies in one top-level 3D segment (a surface bounding the scene, a support group, a
+    free cluster; pixels without a segment count as one); 0: keep all. Measured on the synthetic
+    tabletop (seed 0; root precision / 2D tree ceiling at the group level): 0 0.77 / 0.82, 0.8 0.92 /
+    0.76, 0.9 0.95 / 0.77, 0.95 0.95 / 0.78."""
     geometry_descriptor_weight: float = 1.0
     """Weight of the geometric descriptor block (colour 1, texture and position 0.6)."""
     geometry_radii: list[float] = field(default_factory=lambda: [1.5, 2.0, 3.0])
-    """3D clusters: linking radii in units of the cloud's spacing (median distance to the 4th nearest
-    splat); one nested partition each."""
+    """3D clusters: two splats link when closer than this factor times the smaller of their own
+    spacings (distance to the 4th nearest splat); one nested partition per factor, the largest also
+    for the top level and the support tree."""
     geometry_dense: float = 3.0
     """3D clusters: only splats whose own spacing is at most this many times the cloud's spacing are
     clustered (a textureless surface is a sparse scatter of splats that links everything); 0: all."""

@@ -121,16 +121,22 @@ def _resize_cells(props: ProposalSet, shape: tuple[int, int]) -> ProposalSet:
 
 
 def add_geometry_proposals(props: ProposalSet, geometry, cfg) -> tuple[ProposalSet, dict]:
-    """The geometric steps on a view's proposals (at the processing size): image proposals that
-    straddle top-level 3D segments are dropped ('builtin' source, ``geometry_straddle``), then the
-    visible 3D segments are added (``geometry_proposals3d``). Returns the set and counts."""
+    """The geometric steps on a view's proposals (at the processing size), with
+    ``geometry_proposals3d`` on: image proposals that straddle top-level 3D segments are dropped
+    ('builtin' source, ``geometry_straddle``), then the visible 3D segments are added (they take the
+    dropped ones' place). Returns the set and counts."""
     from h2g_points.supervision.proposals3d import segment_masks, straddling, top_level_map
 
     info = {"straddling_dropped": 0, "proposals3d": 0}
     if geometry is None or not geometry.segments.shape[0]:
         return props, info
     h, w = props.shape
-    if cfg.proposals == "builtin" and cfg.geometry_straddle > 0 and props.n_masks:
+    if (
+        cfg.proposals == "builtin"
+        and cfg.geometry_straddle > 0
+        and cfg.geometry_proposals3d
+        and props.n_masks
+    ):
         top = top_level_map(geometry)
         if top is not None:
             if top.shape != (h, w):

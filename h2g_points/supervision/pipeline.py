@@ -165,7 +165,7 @@ def scene_geometry(work, scfg, views, seed: int = 0) -> SceneGeometry:
         "splats": _content_hash(work.splats_file),
     }
     seg = None
-    if scfg.geometry_proposals3d or (scfg.geometry_straddle > 0 and scfg.proposals == "builtin"):
+    if scfg.geometry_proposals3d:
         from h2g_points.supervision.proposals3d import Segmentation3D, segment_splats
 
         settings = {
