@@ -42,8 +42,14 @@ def run_all(scene_dir, out_dir, cfg, resume: bool = False) -> dict:
     reports = train(scene_dir, work.root, cfg, stage="colour", resume=resume)
     timings["colour_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    supervise_scene(scene_dir, work.root, cfg)
+    sup_paths = supervise_scene(scene_dir, work.root, cfg)
     timings["supervise_s"] = time.perf_counter() - t0
+    if resume and work.features_file.exists() and sup_paths:
+        # supervision newer than the grouping features (its cues changed: the splats were fitted
+        # since): the grouping stage is not finished for this supervision
+        newest = max(p.stat().st_mtime_ns for p in sup_paths)
+        if newest > work.features_file.stat().st_mtime_ns:
+            work.update_meta(done={"grouping": None})
     t0 = time.perf_counter()
     reports.update(train(scene_dir, work.root, cfg, stage="grouping", resume=resume))
     timings["grouping_s"] = time.perf_counter() - t0
