@@ -418,3 +418,42 @@ def test_supervise_scene_falls_back_then_uses_the_fitted_splats(synth_scene, tmp
     off = load_config(overrides=["supervision.workers=0", "num_threads=1", "supervision.geometry=false"])
     supervise_scene(synth_scene, work.root, off)
     assert load_supervision(paths[0]).settings["cues"] == {"geometry": False}
+
+
+# ----------------------------------------------------------------------------------------------
+# the order of `run`
+
+
+@pytest.mark.slow
+def test_run_fits_the_splats_before_the_supervision_that_sees_them(tmp_path):
+    from h2g_points.layout import OutDir, WorkDir
+    from h2g_points.pipeline import run_all
+    from h2g_points.scene.synth import make_synthetic_scene
+    from h2g_points.supervision.pipeline import load_supervision
+
+    scene = tmp_path / "scene"
+    make_synthetic_scene(scene, preset="tabletop", seed=3, views=6, size=(128, 96))
+    tiny = [
+        "num_threads=1",
+        "scene.densify_to=0",
+        "supervision.workers=0",
+        "colour.iterations=60",
+        "colour.densify_from=20",
+        "colour.densify_until=40",
+        "colour.densify_every=20",
+        "grouping.iterations=40",
+        "grouping.rays_per_iter=512",
+        "grouping.warmup=10",
+        "grouping.pool_per_view=4096",
+    ]
+    out = OutDir(tmp_path / "out")
+    run_all(scene, out.root, load_config(overrides=tiny))
+    work = WorkDir(out.root / "work")
+    sups = sorted(work.supervision_dir.glob("*.npz"))
+    assert sups and all(load_supervision(p).settings["cues"]["geometry"] for p in sups)
+    # the splats are fitted before the supervision, which is done before the grouping features
+    t_splats = work.splats_file.stat().st_mtime_ns
+    t_sup = [p.stat().st_mtime_ns for p in sups]
+    assert t_splats < min(t_sup) and max(t_sup) < work.features_file.stat().st_mtime_ns
+    assert json.loads(work.meta_file.read_text())["supervision"]["cues"]["splats"]
+    assert out.hierarchy_json.exists()
