@@ -239,6 +239,15 @@ def test_segmentation_keeps_the_table_with_what_stands_on_it_apart_from_a_free_o
     assert seg.info["cpu_seconds"] < 30
 
 
+@pytest.mark.parametrize("n", [0, 1, 3, 50])
+@pytest.mark.parametrize("n_views", [0, 2])
+def test_segmentation_of_tiny_clouds_is_well_formed(n, n_views):
+    sp = splats_from_points(np.random.default_rng(0).normal(size=(n, 3)), 0.05)
+    seg = segment_splats(sp, orbit(n_views) if n_views else [], geometry_cfg())
+    assert seg.labels.shape == (len(seg.names), n) and seg.labels.dtype == np.int32
+    assert "room" in seg.names and "top" in seg.names and (seg.labels >= -1).all()
+
+
 def test_segmentation_round_trips_through_its_file(tmp_path):
     seg = Segmentation3D(np.array([[0, 1, -1]], np.int32), ["room"], {"spacing": 0.1})
     seg.save(tmp_path / "s.npz")

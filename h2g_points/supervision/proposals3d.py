@@ -381,16 +381,18 @@ def bounds_scene(
     all of ``xyz[idx]`` (other than the plane's own points) too, not counting what lies behind the
     plane's own piece (inside its footprint: hidden behind it, such as the splats a textureless
     table top scatters below itself)."""
-    cs = cameras @ plane["normal"] + plane["offset"]
-    side = float(np.mean(cs > 0))
-    if 0.1 < side < 0.9:
-        return False
     others = np.setdiff1d(idx, plane["members"], assume_unique=False)
     if others.size == 0:
         return True
     sd = xyz[others] @ plane["normal"] + plane["offset"]
     t = tol[others]
-    far = sd < -t if side >= 0.9 else sd > t
+    if cameras.shape[0]:
+        side = float(np.mean(cameras @ plane["normal"] + plane["offset"] > 0))
+        if 0.1 < side < 0.9:
+            return False
+        far = sd < -t if side >= 0.9 else sd > t
+    else:  # no cameras: the far side is the emptier one
+        far = sd > t if (sd > t).sum() < (sd < -t).sum() else sd < -t
     if far.any():
         m = plane["members"]
         c0 = xyz[m].mean(axis=0)
@@ -568,7 +570,7 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
         ],
         "inner_planes": [int(p["members"].size) for p in inner],
         "support_roots": [] if tree is None else [int(r) for r in tree["roots"]],
-        "segments": {n: int(lab.max()) + 1 for n, lab in zip(names, labels)},
+        "segments": {n: int(lab.max(initial=-1)) + 1 for n, lab in zip(names, labels)},
         "cpu_seconds": time.process_time() - t0,
     }
     return Segmentation3D(labels=labels, names=names, info=info)
