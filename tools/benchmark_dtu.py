@@ -206,7 +206,7 @@ def main() -> int:
             copy_colour_stage(args.colour_from, out.root / "work")
         log(f"run: {args.scene} -> {args.out}")
         run_all(args.scene, out.root, cfg, resume=True)
-    levels = len(json.loads(out.hierarchy_json.read_text()).get("level_names", [])) or cfg.export.levels
+    levels = len(json.loads(out.hierarchy_json.read_text()).get("levels", [])) or cfg.export.levels
     doc = {"scene": str(args.scene), "out": str(args.out), **measure(out.root, args.masks, levels)}
     meta = out.root / "work" / "meta.json"
     if meta.exists():
