@@ -111,7 +111,10 @@ class SupervisionConfig:
     for the top level and the support tree."""
     geometry_dense: float = 3.0
     """3D clusters: only splats whose own spacing is at most this many times the cloud's spacing are
-    clustered (a textureless surface is a sparse scatter of splats that links everything); 0: all."""
+    clustered (a textureless surface is a sparse scatter of splats that links everything); 0: all.
+    Measured (root precision at the group level, synthetic seed 0 / the best 3D segment's IoU with
+    DTU scan37's foreground masks): 3: tabletop 0.95, cluttered 0.97, DTU 0.88; 4: 0.96, 0.87, 0.88;
+    5: 0.96, 0.86, 0.85. The tumbler (white, before a white wall) holds together from 4 on."""
     geometry_plane_tol: float = 1.0
     """Support planes: inlier distance in spacings."""
     geometry_plane_min_frac: float = 0.02
