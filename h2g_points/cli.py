@@ -70,6 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("h2g-points: interrupted", file=sys.stderr)
         return 130
+    from h2g_points.utils.log import flush_notes
+
+    flush_notes()
     return int(rc or 0)
 
 

@@ -127,16 +127,17 @@ def auto_threads() -> int:
 _NOTED: list[int] = []  # the last thread count a note announced
 
 
-def _set_torch_threads(n: int, auto: bool) -> None:
+def _set_torch_threads(n: int, auto: bool, now: bool = False) -> None:
     import torch
 
     if torch.get_num_threads() != n:
         torch.set_num_threads(n)
     cores = available_cores()
     if auto and n < cores and _NOTED[-1:] != [n]:
-        from h2g_points.utils.log import note
+        from h2g_points.utils.log import note, note_later
 
-        note(
+        # at a stage's start the note waits for its first output (an input error stays one line)
+        (note if now else note_later)(
             f"{cores - n} of {cores} cores busy with other work: {n} thread{'s' if n > 1 else ''} "
             "(re-checked every few seconds; --set num_threads=N fixes the count)"
         )
@@ -180,5 +181,5 @@ class ThreadGovernor:
 
         n = auto_threads()
         if torch.get_num_threads() != n:
-            _set_torch_threads(n, True)
+            _set_torch_threads(n, True, now=True)
             self.changes += 1
