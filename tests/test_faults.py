@@ -119,7 +119,9 @@ def ref(tmp_path_factory) -> Reference:
 
 
 def stage_commands(scene, work, out, config) -> dict:
+    # in run's order: the colour stage, the supervision (which sees the fitted splats), the rest
     return {
+        "colour": h2g("train", scene, "--work", work, "--config", config, "--stage", "colour"),
         "supervise": h2g("supervise", scene, "--work", work, "--config", config),
         "train": h2g("train", scene, "--work", work, "--config", config),
         "export": h2g("export", work, "--out", out, "--config", config),
@@ -179,6 +181,8 @@ def copy_out(ref: Reference, dst: Path, renders: bool = False) -> OutDir:
 
 def test_killed_supervise_reruns_to_the_same_files(ref, tmp_path):
     w = WorkDir(tmp_path / "w")
+    w.colour_dir.mkdir(parents=True)
+    shutil.copyfile(ref.work.splats_file, w.splats_file)  # the supervision sees the fitted splats
     argv = stage_commands(ref.scene, w.root, None, ref.config)["supervise"]
     delay = RNG.uniform(0.3, 0.95) * ref.seconds["supervise"]
     killed = kill_after(argv, delay)

@@ -648,7 +648,7 @@ def test_damaged_supervision_files_are_recomputed(tmp_path, capsys):
     capsys.readouterr()
     supervise_scene(tmp_path / "s", tmp_path / "w", cfg)
     err = capsys.readouterr().err
-    notes = [ln for ln in err.splitlines() if "damaged" in ln]
+    notes = [ln for ln in err.splitlines() if "damaged (it does not read back whole)" in ln]
     assert len(notes) == 2 and paths[0].name in notes[0] and paths[1].name in notes[1], err
     for p, r in zip(paths, ref):
         s = load_supervision(p)

@@ -34,6 +34,7 @@ from h2g_points.eval.chain import (  # noqa: F401  (the names experiment scripts
     step_splats,
     step_tree,
 )
+from h2g_points.layout import WorkDir
 
 diagnose = quality_chain
 table = chain_table
@@ -62,7 +63,7 @@ def make_run(
     with ``completeness`` also the evaluation (``h2g-points eval``: 3D Completeness, group recall)."""
     from h2g_points.config import load_config
     from h2g_points.export.pipeline import export_work
-    from h2g_points.layout import OutDir, WorkDir
+    from h2g_points.layout import OutDir
     from h2g_points.scene.synth import make_synthetic_scene
     from h2g_points.supervision import supervise_scene
     from h2g_points.train.pipeline import train
@@ -159,6 +160,34 @@ def variants_table(default: list[dict], variants: dict[str, list[dict]]) -> str:
     return "\n".join(lines)
 
 
+def proposals_table(results: dict) -> str:
+    """Markdown: every preset's proposal sources side by side (means over seeds): the supervision's
+    root precision (docs of tools.benchmark_quality.root_consistency), 3D Completeness (view-wise
+    mean), and the best exported group of the same named level per GT level, and of any level."""
+    lines = [
+        "| scene | proposals | root precision group / object | Completeness | same level group / object / part "
+        "| any level (mean) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for (preset, prop), rs in results.items():
+        comps = [c["mean"] for c in (completeness_of(r["out"]) for r in rs) if c]
+        roots = [r.get("roots") or {} for r in rs]
+        rp = [
+            np.nanmean([x.get(f"root_precision_{lv}", np.nan) for x in roots]) for lv in ("group", "object")
+        ]
+        levels = list(rs[0]["means"]["level_same"])
+        same = [np.mean([r["means"]["level_same"][lv] for r in rs]) for lv in levels]
+        anyl = np.mean([np.mean(list(r["means"]["level_any"].values())) for r in rs])
+        lines.append(
+            f"| {preset} | {prop} | {rp[0]:.2f} / {rp[1]:.2f} | "
+            + (f"{np.mean(comps):.3f}" if comps else "-")
+            + " | "
+            + " / ".join(f"{v:.3f}" for v in same)
+            + f" | {anyl:.3f} |"
+        )
+    return "\n".join(lines)
+
+
 def markdown(results: dict, args, seconds: float, variants: dict | None = None) -> str:
     from tools.benchmarks_md import machine_line
 
@@ -175,6 +204,11 @@ def markdown(results: dict, args, seconds: float, variants: dict | None = None) 
         "`level_any` / `level_same` the best group of any named level / of the same level; "
         "`table_ball` (not a step) the trained per-splat vectors themselves. `keep`: the ratio of a step's "
         "mean to the step before. Means over the seeds.",
+        "",
+        "The proposal sources side by side (root precision: the fraction of leaf pairs under one root "
+        "of a view's supervision that lie in one GT node; Completeness: view-wise mean over the levels):",
+        "",
+        proposals_table(results),
         "",
     ]
     for (preset, prop), rs in results.items():
@@ -246,7 +280,11 @@ def main() -> int:
                     args.root, preset, seed, prop, args.config, args.set, args.views, args.size, args.eval
                 )
                 log(f"[{preset} s{seed} {prop}] diagnose")
-                results.setdefault((preset, prop), []).append(diagnose(scene, work, out, cfg))
+                r = diagnose(scene, work, out, cfg)
+                from tools.benchmark_quality import root_consistency
+
+                r["roots"] = root_consistency(Path(scene), WorkDir(work).supervision_dir)
+                results.setdefault((preset, prop), []).append(r)
                 if args.export_variants:
                     for name, sets in EXPORT_VARIANTS.items():
                         log(f"[{preset} s{seed} {prop}] export variant: {name}")
@@ -262,7 +300,8 @@ def main() -> int:
         from tools.benchmarks_md import update_section
 
         update_section(
-            "diagnose", markdown({k: v for k, v in results.items() if k[0] != "run"}, args, doc["seconds"])
+            "diagnose",
+            markdown({k: v for k, v in results.items() if k[0] != "run"}, args, doc["seconds"], variants),
         )
     return 0
 

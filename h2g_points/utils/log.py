@@ -7,7 +7,6 @@ from __future__ import annotations
 import os
 import sys
 
-
 _PENDING: list[str] = []  # notes held back until the work starts (see note_later)
 
 
