@@ -32,3 +32,12 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="session")
+def synth_scene(tmp_path_factory):
+    """A small synthetic tabletop (3 views at 160x120, seed 0), made once per session."""
+    synth = pytest.importorskip("h2g_points.scene.synth")
+    d = tmp_path_factory.mktemp("synth") / "scene"
+    synth.make_synthetic_scene(d, preset="tabletop", seed=0, views=3, size=(160, 120))
+    return d

@@ -383,14 +383,6 @@ def test_geometry_config_keys_are_checked():
 # supervise_scene: cues, cache and fallback
 
 
-@pytest.fixture(scope="module")
-def synth_scene(tmp_path_factory):
-    synth = pytest.importorskip("h2g_points.scene.synth")
-    d = tmp_path_factory.mktemp("synth") / "scene"
-    synth.make_synthetic_scene(d, preset="tabletop", seed=0, views=3, size=(160, 120))
-    return d
-
-
 def test_supervise_scene_falls_back_then_uses_the_fitted_splats(synth_scene, tmp_path, capfd):
     from h2g_points.layout import WorkDir
     from h2g_points.scene import init_splats, load_scene

@@ -13,14 +13,6 @@ from h2g_points.layout import WorkDir
 from h2g_points.supervision.pipeline import load_supervision, supervise_scene
 
 
-@pytest.fixture(scope="module")
-def synth_scene(tmp_path_factory):
-    synth = pytest.importorskip("h2g_points.scene.synth")
-    d = tmp_path_factory.mktemp("synth") / "scene"
-    synth.make_synthetic_scene(d, preset="tabletop", seed=0, views=3, size=(160, 120))
-    return d
-
-
 def cfg_with(*overrides):
     return load_config(overrides=list(overrides))
 

@@ -205,7 +205,7 @@ def main() -> int:
         if args.colour_from:
             copy_colour_stage(args.colour_from, out.root / "work")
         log(f"run: {args.scene} -> {args.out}")
-        run_all(args.scene, out.root, cfg, resume=True)
+        run_all(args.scene, out.root, cfg)  # resume "auto": a finished stage with the same settings is reused
     levels = len(json.loads(out.hierarchy_json.read_text()).get("levels", [])) or cfg.export.levels
     doc = {"scene": str(args.scene), "out": str(args.out), **measure(out.root, args.masks, levels)}
     meta = out.root / "work" / "meta.json"
