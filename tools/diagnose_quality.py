@@ -191,7 +191,7 @@ def proposals_table(results: dict) -> str:
 def markdown(results: dict, args, seconds: float, variants: dict | None = None) -> str:
     from tools.benchmarks_md import machine_line
 
-    cmd = "python -m tools.diagnose_quality " + " ".join(sys.argv[1:])
+    cmd = getattr(args, "command", None) or "python -m tools.diagnose_quality " + " ".join(sys.argv[1:])
     lines = [
         "## Quality chain: what each step keeps of the 2D supervision",
         "",
@@ -257,6 +257,15 @@ def main() -> int:
     ap.add_argument("--set", action="append", default=[])
     ap.add_argument("--root", type=Path, default=Path("/tmp/h2g_diagnose"))
     ap.add_argument("--write", action="store_true", help="write the tables into BENCHMARKS.md")
+    ap.add_argument(
+        "--from-json",
+        type=Path,
+        default=None,
+        help="tables from the JSON an earlier invocation printed (no runs); with --write, into BENCHMARKS.md",
+    )
+    ap.add_argument(
+        "--command", default=None, help="with --from-json: the command that made it (older JSONs lack it)"
+    )
     ap.add_argument("--eval", action="store_true", help="also evaluate every run (3D Completeness)")
     ap.add_argument(
         "--export-variants",
@@ -265,6 +274,8 @@ def main() -> int:
     )
     args = ap.parse_args()
     os.environ.setdefault("H2G_PROGRESS", "0")
+    if args.from_json:
+        return from_json(args)
     t0 = time.perf_counter()
     results: dict[tuple[str, str], list[dict]] = {}
     variants: dict[tuple[str, str], dict[str, list[dict]]] = {}
@@ -293,6 +304,8 @@ def main() -> int:
     doc = {"|".join(k): v for k, v in results.items()}
     doc["export_variants"] = {"|".join(k): v for k, v in variants.items()}
     doc["seconds"] = time.perf_counter() - t0
+    doc["command"] = "python -m tools.diagnose_quality " + " ".join(sys.argv[1:])
+    doc["date"] = time.strftime("%Y-%m-%d")
     print(json.dumps(doc, indent=1))
     for (preset, prop), rs in results.items():
         log(f"\n{preset}, {prop} ({len(rs)} runs)\n" + table(rs))
@@ -303,6 +316,29 @@ def main() -> int:
             "diagnose",
             markdown({k: v for k, v in results.items() if k[0] != "run"}, args, doc["seconds"], variants),
         )
+    return 0
+
+
+def from_json(args) -> int:
+    """The tables of an earlier invocation's JSON (root precision computed where it lacks it)."""
+    from tools.benchmark_quality import root_consistency
+
+    doc = json.loads(args.from_json.read_text())
+    args.command = args.command or doc.get("command")
+    results = {tuple(k.split("|")): v for k, v in doc.items() if "|" in k}
+    variants = {tuple(k.split("|")): v for k, v in (doc.get("export_variants") or {}).items()}
+    for rs in results.values():
+        for r in rs:
+            if "roots" not in r:
+                r["roots"] = root_consistency(Path(r["scene"]), WorkDir(r["work"]).supervision_dir)
+    md = markdown(
+        {k: v for k, v in results.items() if k[0] != "run"}, args, doc.get("seconds", 0.0), variants
+    )
+    print(md)
+    if args.write:
+        from tools.benchmarks_md import update_section
+
+        update_section("diagnose", md)
     return 0
 
 
