@@ -30,6 +30,7 @@ from tools.benchmarks_md import machine_line, update_section
 
 DEFAULT_ITERATIONS = {"colour": 3000, "grouping": 20000}
 MEMORY_GOAL_GB = 16.0
+LOAD = os.getloadavg()  # at the start
 
 
 def _cli() -> list[str]:
@@ -123,7 +124,9 @@ def _markdown(cases: list[dict], setup: dict, cmd: str, args) -> str:
     md = [
         "## Scale: time and memory against splats and views",
         "",
-        f"`{cmd}` on {machine_line()}, {time.strftime('%Y-%m-%d %H:%M')}.",
+        f"`{cmd}` on {machine_line()}, {time.strftime('%Y-%m-%d %H:%M')}; load average (1 min) "
+        f"{LOAD[0]:.1f} at the start, {os.getloadavg()[0]:.1f} at the end (other jobs distort the seconds, "
+        "not the memory).",
         f"Synthetic tabletop at {args.size}; initial splats = `scene.densify_to`; colour {args.colour} and "
         f"grouping {args.grouping} iterations (projected to the defaults' 3000 and 20000 in brackets); "
         "every stage in its own process: wall seconds / peak resident MB of that process. Goal: peak "
