@@ -421,6 +421,24 @@ def test_supervise_scene_falls_back_then_uses_the_fitted_splats(synth_scene, tmp
     assert load_supervision(paths[0]).settings["cues"] == {"geometry": False}
 
 
+def test_given_proposals_use_the_geometry_only_when_asked(synth_scene, tmp_path):
+    from h2g_points.layout import WorkDir
+    from h2g_points.scene import init_splats, load_scene
+    from h2g_points.supervision.pipeline import load_supervision, supervise_scene
+
+    base = ["supervision.workers=0", "num_threads=1", "supervision.proposals=oracle"]
+    work = WorkDir(tmp_path / "work")
+    cfg = load_config(overrides=base)
+    init_splats(load_scene(synth_scene, cfg.scene), cfg.scene, seed=0).save(work.splats_file)
+    plain = load_supervision(supervise_scene(synth_scene, work.root, cfg)[0])
+    assert plain.settings["cues"] == {"geometry": False, "reason": "oracle proposals"}
+    cfg = load_config(overrides=[*base, "supervision.geometry_with_given=true"])
+    sup = load_supervision(supervise_scene(synth_scene, work.root, cfg)[0])
+    cues = sup.settings["cues"]
+    assert cues["geometry"] and cues["proposals3d"] and not cues["edges"]  # edges: builtin only
+    assert sup.stats["proposals3d"] > 0 and sup.settings_hash != plain.settings_hash
+
+
 # ----------------------------------------------------------------------------------------------
 # the order of `run`
 

@@ -75,6 +75,12 @@ class SupervisionConfig:
     and normals, geometry in the region merging, 3D proposals and geometric descriptors (each switched
     by the ``geometry_*`` keys below). ``h2g-points run`` fits the splats before the supervision; a
     ``supervise`` without fitted splats falls back to the image-only cues and says so."""
+    geometry_with_given: bool = False
+    """Also use the geometry with proposals given from outside ('sam', 'folder', 'oracle'): the 3D
+    proposals are added to the given masks and the geometric block to their descriptors. Off by
+    default: on the synthetic scenes with oracle proposals it lowered the exported groups (point mIoU
+    at any named level 0.821 -> 0.780 on tabletop, 0.771 -> 0.751 on cluttered, 3 seeds each;
+    docs/METHOD.md section 2)."""
     geometry_edges: bool = True
     """'builtin' proposals: depth jumps and normal creases join colour edges in the merging's boundary
     criterion; superpixels are cut at depth jumps, and regions are not merged across one unless their

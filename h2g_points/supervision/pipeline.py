@@ -147,6 +147,8 @@ def scene_geometry(work, scfg, views, seed: int = 0) -> SceneGeometry:
     wanted = scfg.geometry and (scfg.geometry_edges or scfg.geometry_proposals3d or scfg.geometry_descriptors)
     if not wanted:
         return SceneGeometry(cues={"geometry": False})
+    if scfg.proposals != "builtin" and not scfg.geometry_with_given:
+        return SceneGeometry(cues={"geometry": False, "reason": f"{scfg.proposals} proposals"})
     if not work.splats_file.exists():
         note(
             f"supervision: no fitted splats in {work.splats_file} (the colour stage has not run): "

@@ -29,6 +29,7 @@ supervision:
   builtin_min_area: 0.002
   builtin_max_area: 0.95
   geometry: true
+  geometry_with_given: false
   geometry_edges: true
   geometry_proposals3d: true
   geometry_descriptors: true
