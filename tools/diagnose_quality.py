@@ -259,9 +259,11 @@ def main() -> int:
     ap.add_argument("--write", action="store_true", help="write the tables into BENCHMARKS.md")
     ap.add_argument(
         "--from-json",
-        type=Path,
+        nargs="+",
         default=None,
-        help="tables from the JSON an earlier invocation printed (no runs); with --write, into BENCHMARKS.md",
+        metavar="JSON[@PROPOSALS]",
+        help="tables from the JSON earlier invocations printed (no runs; FILE@oracle keeps that file's oracle "
+        "runs only); with --write, into BENCHMARKS.md",
     )
     ap.add_argument(
         "--command", default=None, help="with --from-json: the command that made it (older JSONs lack it)"
@@ -323,10 +325,21 @@ def from_json(args) -> int:
     """The tables of an earlier invocation's JSON (root precision computed where it lacks it)."""
     from tools.benchmark_quality import root_consistency
 
-    doc = json.loads(args.from_json.read_text())
-    args.command = args.command or doc.get("command")
-    results = {tuple(k.split("|")): v for k, v in doc.items() if "|" in k}
-    variants = {tuple(k.split("|")): v for k, v in (doc.get("export_variants") or {}).items()}
+    results, variants, seconds, commands = {}, {}, 0.0, []
+    for item in args.from_json:  # several: their tables side by side (a later file's runs win)
+        path, _, only = item.partition("@")
+        doc = json.loads(Path(path).read_text())
+        commands.append(doc.get("command") or path)
+        seconds += doc.get("seconds", 0.0)
+
+        def kept(key: str, only: str = only) -> bool:
+            return "|" in key and (not only or key.split("|")[1] == only)
+
+        results.update({tuple(k.split("|")): v for k, v in doc.items() if kept(k)})
+        variants.update(
+            {tuple(k.split("|")): v for k, v in (doc.get("export_variants") or {}).items() if kept(k)}
+        )
+    args.command = args.command or " ; ".join(commands)
     for rs in results.values():
         for r in rs:
             if "roots" not in r:
