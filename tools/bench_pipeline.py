@@ -1,6 +1,6 @@
 """End-to-end wall time of the project's main jobs: ``h2g-points run`` on the tumbler scene at the
-default settings (issue 6's goal: under 15 minutes on 2 cores) and ``h2g-points demo`` / ``demo
---quick`` (issue 8's goals: under 10 minutes and about 2 minutes).
+default settings and ``h2g-points demo`` / ``demo --quick``; the goals are issue 18's: 5 minutes,
+2 minutes and 40 s on 2 cores (before: 15, 10 and 2 minutes).
 
     python -m tools.bench_pipeline                              # all three, writes the "pipeline" section
     python -m tools.bench_pipeline --jobs quick --no-write
@@ -29,7 +29,7 @@ from tools.benchmarks_md import machine_line, update_section
 
 REPO = Path(__file__).resolve().parent.parent
 TUMBLER = REPO.parent / "shared" / "data" / "tumbler"
-GOALS = {"tumbler": 15 * 60, "demo": 10 * 60, "quick": 2 * 60}
+GOALS = {"tumbler": 5 * 60, "demo": 2 * 60, "quick": 40}  # issue 18 (before: 15 min, 10 min, 2 min)
 
 
 def _cli() -> list[str]:
