@@ -103,6 +103,7 @@ EXPORT_VARIANTS = {
     "HDBSCAN tree": ["export.tree=hdbscan"],
     "levels by eps": ["export.level_rule=eps"],
     "no propagation": ["export.min_weight=0"],
+    "together 0.3": ["export.level_together=0.3"],
     "before (table, HDBSCAN, eps)": [
         "export.features=table",
         "export.tree=hdbscan",
