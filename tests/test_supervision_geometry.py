@@ -274,7 +274,7 @@ def test_rendered_segments_are_the_visible_parts(one_thread):
 
 def _topk(sp, cam):
     from h2g_points.render import rasterize
-    from h2g_points.train.views import camera_tensors
+    from h2g_points.render.cameras import camera_tensors
 
     camt, K = camera_tensors(cam, 160, 120, dtype=torch.float64)
     out = rasterize(

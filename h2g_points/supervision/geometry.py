@@ -152,7 +152,7 @@ def render_view_geometry(
     import torch
 
     from h2g_points.render import core_available, rasterize
-    from h2g_points.train.views import camera_tensors, scaled_K
+    from h2g_points.render.cameras import camera_tensors, scaled_K
 
     cam, K = camera_tensors(view, width, height, dtype=torch.float64)
     R = np.asarray(view.cam_from_world, np.float64)[:3, :3]

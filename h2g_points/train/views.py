@@ -6,20 +6,11 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from h2g_points.render.cameras import camera_tensors, scaled_K  # noqa: F401  (their documented place was here)
+
 
 def scaled_size(view, scale: float) -> tuple[int, int]:
     return max(1, int(round(view.width * scale))), max(1, int(round(view.height * scale)))
-
-
-def scaled_K(view, width: int, height: int) -> np.ndarray:
-    """Intrinsics for the view resized to ``width x height`` (continuous pixel coordinates with
-    centres at +0.5 scale linearly, so fx, cx scale by width ratio and fy, cy by height ratio)."""
-    sx, sy = width / view.width, height / view.height
-    K = np.array(view.K, dtype=np.float64).copy()
-    K[0, :] *= sx
-    K[1, :] *= sy
-    K[2, :] = (0.0, 0.0, 1.0)
-    return K
 
 
 def view_image(view, width: int, height: int) -> torch.Tensor:
@@ -31,13 +22,6 @@ def view_image(view, width: int, height: int) -> torch.Tensor:
         interp = cv2.INTER_AREA if width < img.shape[1] else cv2.INTER_LINEAR
         img = cv2.resize(img, (width, height), interpolation=interp)
     return torch.from_numpy(np.ascontiguousarray(img)).float().div_(255.0)
-
-
-def camera_tensors(view, width: int, height: int, dtype=torch.float32):
-    return (
-        torch.as_tensor(np.asarray(view.cam_from_world, dtype=np.float64), dtype=dtype),
-        torch.as_tensor(scaled_K(view, width, height), dtype=dtype),
-    )
 
 
 @torch.no_grad()
