@@ -55,14 +55,9 @@ def run(argv, ok: bool = True) -> subprocess.CompletedProcess:
 
 def kill_after(argv, delay: float) -> bool:
     """Start ``argv``, SIGKILL it after ``delay`` seconds; False if it had finished by then."""
-    p = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
-    try:
-        p.wait(timeout=delay)
-        return False
-    except subprocess.TimeoutExpired:
-        p.send_signal(signal.SIGKILL)
-        p.wait()
-        return True
+    return _kill_later(
+        subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV), delay
+    )
 
 
 def kill_when(argv, path: Path, then: float) -> bool:
@@ -71,8 +66,12 @@ def kill_when(argv, path: Path, then: float) -> bool:
     p = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
     while not path.exists() and p.poll() is None:
         time.sleep(0.02)
+    return _kill_later(p, then)
+
+
+def _kill_later(p: subprocess.Popen, delay: float) -> bool:
     try:
-        p.wait(timeout=then)
+        p.wait(timeout=delay)
         return False
     except subprocess.TimeoutExpired:
         p.send_signal(signal.SIGKILL)

@@ -35,6 +35,7 @@ from h2g_points.eval.chain import (  # noqa: F401  (the names experiment scripts
     step_tree,
 )
 from h2g_points.layout import WorkDir
+from tools.benchmark_quality import root_consistency
 
 diagnose = quality_chain
 table = chain_table
@@ -295,8 +296,6 @@ def main() -> int:
                 )
                 log(f"[{preset} s{seed} {prop}] diagnose")
                 r = diagnose(scene, work, out, cfg)
-                from tools.benchmark_quality import root_consistency
-
                 r["roots"] = root_consistency(Path(scene), WorkDir(work).supervision_dir)
                 results.setdefault((preset, prop), []).append(r)
                 if args.export_variants:
@@ -324,8 +323,6 @@ def main() -> int:
 
 def from_json(args) -> int:
     """The tables of an earlier invocation's JSON (root precision computed where it lacks it)."""
-    from tools.benchmark_quality import root_consistency
-
     results, variants, seconds, commands = {}, {}, 0.0, []
     for item in args.from_json:  # several: their tables side by side (a later file's runs win)
         path, _, only = item.partition("@")
