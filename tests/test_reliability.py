@@ -657,3 +657,18 @@ def test_damaged_supervision_files_are_recomputed(tmp_path, capsys):
     paths[2].write_bytes(b"PK\x03\x04 broken")
     with pytest.raises(InputError, match=rf"{paths[2].name}: not a readable supervision file .*supervise"):
         load_supervision(paths[2])
+
+
+def test_scene_fingerprint_does_not_depend_on_how_the_path_is_spelled(synth_scene, monkeypatch):
+    """A rerun from another folder (a relative path, '..', a link) reuses the finished stages."""
+    from h2g_points.scene import load_scene
+    from h2g_points.utils.fingerprint import scene_inputs
+
+    plain = scene_inputs(load_scene(synth_scene))
+    monkeypatch.chdir(synth_scene.parent)
+    relative = scene_inputs(load_scene(Path("..") / synth_scene.parent.name / synth_scene.name))
+    link = synth_scene.parent / "link"
+    link.symlink_to(synth_scene, target_is_directory=True)
+    linked = scene_inputs(load_scene(link))
+    assert plain["images"] == relative["images"] == linked["images"]
+    assert plain["model"] == relative["model"] == linked["model"]

@@ -97,13 +97,16 @@ class Fingerprint:
 
 
 def _files_id(paths) -> str:
+    """A hash of the files' absolute paths, sizes and times: the same files however the path was
+    spelled (relative, with '..', through a link), so that a rerun from another folder reuses them."""
     rows = []
     for p in paths:
+        name = str(Path(p).resolve())
         try:
             st = Path(p).stat()
-            rows.append([str(p), st.st_size, st.st_mtime_ns])
+            rows.append([name, st.st_size, st.st_mtime_ns])
         except OSError:
-            rows.append([str(p), None, None])
+            rows.append([name, None, None])
     return settings_hash(rows)
 
 
