@@ -26,6 +26,7 @@ from h2g_points.supervision.proposals3d import (
     linked_components,
     ransac_plane,
     segment_splats,
+    split_by_segments,
     straddling,
     top_level_map,
 )
@@ -312,6 +313,66 @@ def test_straddling_masks_cover_two_top_segments():
     masks[1, :, 3:7] = True  # half and half
     masks[2, :, 8:] = True  # no segment: a textureless table counts as one segment
     assert straddling(ProposalSet.from_masks(masks), top, 0.9).tolist() == [False, True, False]
+
+
+def test_straddling_masks_split_along_top_segments():
+    top = np.full((6, 10), -1)
+    top[:, :5] = 0
+    top[:, 5:8] = 1
+    masks = np.zeros((2, 6, 10), bool)
+    masks[0, :, 3:] = True  # segment 0, segment 1 and the pixels of no segment
+    masks[1, :, 3:7] = True  # its pieces repeat the first mask's pieces in segment 0 (once)
+    masks[1, 0, 8] = True  # a one-pixel piece in no segment, under the smallest area
+    pieces = split_by_segments(ProposalSet.from_masks(masks), top, 2 / 60).masks()
+    want = np.zeros((4, 6, 10), bool)
+    want[0, :, 3:5] = True
+    want[1, :, 5:8] = True
+    want[2, :, 8:] = True
+    want[3, :, 5:7] = True
+    assert sorted(map(bytes, np.packbits(pieces.reshape(len(pieces), -1), axis=1))) == sorted(
+        map(bytes, np.packbits(want.reshape(4, -1), axis=1))
+    )
+    two = np.zeros((1, 6, 10), bool)
+    two[0, :2, 8:] = two[0, 4:, 8:] = True  # two blobs in no segment: two pieces
+    assert split_by_segments(ProposalSet.from_masks(two), top, 0.0).n_masks == 2
+
+
+def _planted_geometry(segment: np.ndarray, depth: np.ndarray) -> ViewGeometry:
+    h, w = segment.shape
+    normals = np.zeros((h, w, 3), np.float32)
+    normals[..., 2] = 1.0
+    segs = np.stack([np.full((h, w), -1, np.int32), segment.astype(np.int32)])
+    return ViewGeometry(
+        depth.astype(np.float32),
+        np.ones((h, w), bool),
+        normals,
+        np.zeros((h, w, 3), np.float32),
+        segs,
+        ("room", "scene"),
+    )
+
+
+def test_fill_segment_holes_fills_an_objects_plain_middle_not_the_surface_beside_it():
+    from h2g_points.supervision.geometry import fill_segment_holes
+
+    h, w = 60, 80
+    depth = np.full((h, w), 3.0)
+    depth[10:40, 10:50] = 2.0  # an object before a wall
+    seg = np.full((h, w), -1)
+    seg[10:40, 10:50] = 0
+    seg[20:30, 15:45] = -1  # its plain middle: no segment
+    seg[25:40, 25:30] = -1  # ... open to the object's lower edge by a 5-pixel gap
+    seg[45:55, 60:75] = 1  # another segment on the wall
+    out = fill_segment_holes(_planted_geometry(seg, depth), 0.2, 0.1, 30.0).segments[1]
+    assert (out[10:39, 10:50] == 0).all()  # the middle and the gap join the object (not the edge row)
+    assert (out[seg == 1] == 1).all()
+    assert (out[depth == 3.0][seg[depth == 3.0] < 0] == -1).all()  # the wall stays without a segment
+    held = fill_segment_holes(_planted_geometry(seg, depth), 0.0, 0.1, 30.0).segments[1]
+    assert np.array_equal(held, seg)  # 0: off
+    deep = depth.copy()
+    deep[20:30, 15:45] = 2.6  # the middle is a hole through the object (a depth jump): not filled
+    out = fill_segment_holes(_planted_geometry(seg, deep), 0.2, 0.1, 30.0).segments[1]
+    assert (out[22:28, 17:43] == -1).all()
 
 
 def test_builtin_proposals_do_not_merge_across_a_depth_jump(one_thread):

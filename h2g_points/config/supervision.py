@@ -109,6 +109,17 @@ class SupervisionConfig:
     free cluster; pixels without a segment count as one); 0: keep all. Measured on the synthetic
     tabletop (seed 0; root precision / 2D tree ceiling at the group level): 0 0.77 / 0.82, 0.8 0.92 /
     0.76, 0.9 0.95 / 0.77, 0.95 0.95 / 0.78."""
+    geometry_straddle_split: bool = False
+    """What becomes of a straddling image proposal: False drops it; True replaces it by its connected
+    pieces inside each top-level 3D segment and inside the pixels no segment holds (pieces under
+    ``builtin_min_area`` dropped), so that a colour region spanning a textureless object and the
+    surface behind it still proposes the object's part the 3D segmentation left out."""
+    geometry_fill_holes: float = 0.0
+    """Fill the holes of the top-level 3D segments in every view: a pixel no top-level segment holds,
+    inside a segment's outline (its mask closed with a disc of this fraction of the view's shorter
+    side, holes filled) and reached from it without a depth jump or a normal crease, joins it (the
+    plain, sparsely splatted middle of an object; h2g_points.supervision.geometry.fill_segment_holes);
+    0: off."""
     geometry_descriptor_weight: float = 1.0
     """Weight of the geometric descriptor block (colour 1, texture and position 0.6)."""
     geometry_radii: list[float] = field(default_factory=lambda: [1.5, 2.0, 3.0])
@@ -192,6 +203,7 @@ class SupervisionConfig:
         for key in (
             "geometry_jump_agree",
             "geometry_straddle",
+            "geometry_fill_holes",
             "geometry_plane_min_frac",
             "geometry_inner_min_frac",
         ):

@@ -123,9 +123,15 @@ def _resize_cells(props: ProposalSet, shape: tuple[int, int]) -> ProposalSet:
 def add_geometry_proposals(props: ProposalSet, geometry, cfg) -> tuple[ProposalSet, dict]:
     """The geometric steps on a view's proposals (at the processing size), with
     ``geometry_proposals3d`` on: image proposals that straddle top-level 3D segments are dropped
-    ('builtin' source, ``geometry_straddle``), then the visible 3D segments are added (they take the
+    ('builtin' source, ``geometry_straddle``) or, with ``geometry_straddle_split``, replaced by their
+    pieces inside each top-level segment; then the visible 3D segments are added (they take the
     dropped ones' place). Returns the set and counts."""
-    from h2g_points.supervision.proposals3d import segment_masks, straddling, top_level_map
+    from h2g_points.supervision.proposals3d import (
+        segment_masks,
+        split_by_segments,
+        straddling,
+        top_level_map,
+    )
 
     info = {"straddling_dropped": 0, "proposals3d": 0}
     if geometry is None or not geometry.segments.shape[0]:
@@ -142,8 +148,14 @@ def add_geometry_proposals(props: ProposalSet, geometry, cfg) -> tuple[ProposalS
             if top.shape != (h, w):
                 top = cv2.resize(top, (w, h), interpolation=cv2.INTER_NEAREST)
             drop = straddling(props, top, cfg.geometry_straddle)
+            pieces = None
+            if drop.any() and cfg.geometry_straddle_split:
+                pieces = split_by_segments(props.subset(drop), top, cfg.builtin_min_area)
+                info["straddling_pieces"] = pieces.n_masks
             if drop.any():
                 props = props.subset(~drop)
+                if pieces is not None and pieces.n_masks:
+                    props = props.concat(pieces) if props.n_masks else pieces
             info["straddling_dropped"] = int(drop.sum())
     if cfg.geometry_proposals3d:
         extra = segment_masks(geometry, (h, w), cfg.builtin_min_area, cfg.builtin_max_area)

@@ -21,7 +21,7 @@ pixel's normal and its 8 neighbours').
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -241,6 +241,69 @@ def visible_segments(
         keep = valid & (best >= 0) & (best_w > 0.5 * total)
         out[p] = np.where(keep, best, -1)
     return out
+
+
+def fill_segment_holes(
+    geom: ViewGeometry, close: float, jump: float, crease_deg: float, top_level=("room", "top", "scene")
+) -> ViewGeometry:
+    """``geom`` with the holes of its top-level segments filled: in each view, a pixel that no
+    top-level segment holds but that lies inside one segment's outline (its mask closed with a disc
+    of ``close`` times the view's shorter side, then its holes filled) takes that segment's labels in
+    every partition, grown from the segment's own pixels one 4-neighbour step at a time over valid
+    pixels without a depth jump (``jump``, as :func:`depth_jumps`) or a normal crease
+    (``crease_deg``). The plain, sparsely splatted middle of an object that the 3D segmentation left
+    out joins the object around it; a surface beside the object does not."""
+    from scipy.ndimage import binary_fill_holes
+
+    P = geom.segments.shape[0]
+    names = list(geom.partitions)
+    tops = [names.index(n) for n in top_level if n in names]
+    if not P or not tops or close <= 0:
+        return geom
+    h, w = geom.shape
+    segs = geom.segments.reshape(P, -1)
+    room = segs[names.index("room")] if "room" in names else np.full(h * w, -1)
+    inner = [i for i in tops if names[i] != "room"]
+    inner = segs[inner[-1]] if inner else np.full(h * w, -1)  # 'scene' when there, else 'top'
+    base = int(room.max()) + 1 if room.size else 0
+    comp = np.where(room >= 0, room, np.where(inner >= 0, inner + base, -1)).reshape(h, w)
+    held = (segs[tops] >= 0).any(axis=0).reshape(h, w)
+    if held.all() or not held.any():
+        return geom
+    crease = 1.0 - np.cos(np.radians(crease_deg))
+    passable = geom.valid & (depth_jumps(geom) < jump) & (normal_creases(geom) < crease)
+    r = max(1, int(round(close * min(h, w) / 2)))
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    uniq, key = np.unique(segs.T, axis=0, return_inverse=True)  # one key per label tuple
+    key = key.reshape(h, w).astype(np.float32) + 1
+    lab = np.zeros((h, w), np.float32)  # the key a free pixel takes (0: none)
+    taken = held.copy()
+    for t in np.unique(comp[comp >= 0]).tolist():
+        mask = comp == t
+        padded = np.pad(mask.astype(np.uint8), r + 1)  # no closing against the image border
+        closed = cv2.morphologyEx(padded, cv2.MORPH_CLOSE, disc)[r + 1 : r + 1 + h, r + 1 : r + 1 + w]
+        outline = binary_fill_holes(closed > 0)
+        free = outline & ~taken & passable
+        if not free.any():
+            continue
+        cur = np.where(mask, key, 0).astype(np.float32)
+        for _ in range(h + w):
+            grown = cv2.dilate(cur, cross)
+            take = free & (grown > 0) & (cur == 0)
+            if not take.any():
+                break
+            cur[take] = grown[take]
+            free &= ~take
+        got = (cur > 0) & ~mask & ~taken
+        lab[got] = cur[got]
+        taken |= got
+    got = (lab > 0).ravel()
+    if not got.any():
+        return geom
+    out = segs.copy()
+    out[:, got] = uniq[lab.ravel()[got].astype(np.int64) - 1].T
+    return replace(geom, segments=out.reshape(P, h, w))
 
 
 def depth_jumps(geom: ViewGeometry) -> np.ndarray:

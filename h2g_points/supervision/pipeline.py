@@ -131,12 +131,17 @@ class SceneGeometry:
         """The ViewGeometry of ``view`` at the supervision's working size (None: no geometry)."""
         if not self.active:
             return None
-        from h2g_points.supervision.geometry import render_view_geometry, working_size
+        from h2g_points.supervision.geometry import fill_segment_holes, render_view_geometry, working_size
 
         h, w = working_size(int(view.height), int(view.width), scfg)
-        return render_view_geometry(
+        geom = render_view_geometry(
             self.splats, view, h, w, normals=scfg.geometry_normals, segmentation=self.segmentation
         )
+        if scfg.geometry_fill_holes > 0:
+            geom = fill_segment_holes(
+                geom, scfg.geometry_fill_holes, scfg.geometry_jump, scfg.geometry_crease_deg
+            )
+        return geom
 
 
 def scene_geometry(work, scfg, views, seed: int = 0) -> SceneGeometry:

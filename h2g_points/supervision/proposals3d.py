@@ -824,6 +824,37 @@ def segment_masks(geometry, shape: tuple[int, int], min_area: float, max_area: f
     return props.subset(keep)
 
 
+def split_by_segments(props, top: np.ndarray, min_area: float):
+    """The masks of ``props`` cut along the top-level map ``top`` (int [h, w]; -1: no segment, a
+    region of its own): every 8-connected piece of a mask inside one segment, or inside the pixels
+    no segment holds, covering at least ``min_area`` of the image, as a
+    :class:`~h2g_points.supervision.leaves.ProposalSet` (identical pieces once)."""
+    import cv2
+
+    from h2g_points.supervision.leaves import ProposalSet
+
+    h, w = top.shape
+    least = max(1, int(np.ceil(min_area * h * w)))
+    pieces, seen = [], set()
+    for mask in props.masks():
+        for t in np.unique(top[mask]).tolist():
+            part = (mask & (top == t)).astype(np.uint8)
+            if int(part.sum()) < least:
+                continue
+            n, comp, stats, _ = cv2.connectedComponentsWithStats(part, connectivity=8)
+            for k in range(1, n):
+                if stats[k, cv2.CC_STAT_AREA] < least:
+                    continue
+                piece = comp == k
+                key = np.packbits(piece).tobytes()
+                if key not in seen:
+                    seen.add(key)
+                    pieces.append(piece)
+    if not pieces:
+        return ProposalSet.from_masks(np.zeros((0, h, w), bool))
+    return ProposalSet.from_masks(np.stack(pieces))
+
+
 def straddling(props, top: np.ndarray, keep_frac: float) -> np.ndarray:
     """bool [M]: masks of ``props`` that straddle top-level 3D segments: no segment of ``top``
     (int [h, w]; -1, no segment, counts as one: a textureless table the splats do not hold) holds
