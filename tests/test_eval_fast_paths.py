@@ -75,6 +75,28 @@ def test_generic_single_linkage_equals_hdbscan_bit_for_bit(kind, seed, backend):
         assert np.array_equal(got, ref), (kind, seed, n, d, ms)
 
 
+@pytest.mark.parametrize("kind", ["gauss", "ties", "duplicates", "clusters"])
+def test_native_fast_loops_equal_the_first_implementation_bit_for_bit(kind):
+    """The compiled core's windowed core distances and fused (AVX-512) Prim's loop against its first
+    implementation (``portable=True``: nth_element over a bounded gather, the scalar loop), on sizes
+    around the SIMD width and the window, every k up to n - 1 at the small sizes."""
+    _backend("native")
+    core = native_core()
+    if not hasattr(core, "core_distances2"):
+        pytest.skip("the compiled core predates core_distances2 (rebuild it)")
+    rng = np.random.default_rng(7)
+    for n in (2, 3, 8, 9, 17, 64, 250, 251, 263, 700):
+        x = _points(kind, n, int(rng.integers(2, 12)), n)
+        g = x @ x.T
+        sq = np.einsum("ij,ij->i", x, x)
+        ks = range(1, n) if n <= 17 else (1, 2, 30, 121, n - 1)
+        for k in (k for k in ks if k <= n - 1):
+            a = core.core_distances2(g, sq, k)
+            b = core.core_distances2(g, sq, k, portable=True)
+            assert np.array_equal(a, b), (kind, n, k)
+            assert np.array_equal(core.mst(g, sq, k), core.mst(g, sq, k, portable=True)), (kind, n, k)
+
+
 @pytest.mark.parametrize("kind", ["gauss", "ties", "duplicates"])
 def test_condense_equals_hdbscans_condense_tree_row_for_row(kind):
     from hdbscan._hdbscan_tree import condense_tree

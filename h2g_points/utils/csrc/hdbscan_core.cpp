@@ -3,7 +3,7 @@
 // h2g_points/utils/hdbscan_tree.py (itself checked against hdbscan.HDBSCAN(algorithm="generic"));
 // tests/test_eval_fast_paths.py compares all three.
 //
-//   mst(g [n,n] f64, sq [n] f64, k) -> [n-1, 3] f64 (source, new node, distance), hdbscan's
+//   mst(g [n,n] f64, sq [n] f64, k, portable=False) -> [n-1, 3] f64 (source, new node, distance), hdbscan's
 //       mst_linkage_core on the mutual-reachability matrix, which is never formed: with
 //       d2[i,j] = ((-2 g[i,j]) + sq[i]) + sq[j] (sklearn's euclidean_distances: g = X X^T from BLAS,
 //       sq the squared row norms), the squared core distance c2[j] is the k-th smallest of column j
@@ -11,7 +11,11 @@
 //       max(sqrt(max(d2, 0)), sqrt(c2[i]), sqrt(c2[j])) = sqrt(max(d2[i,j], c2[i], c2[j])) (sqrt is
 //       monotone and correctly rounded). g is symmetric (syrk), so column j of d2 is row j of
 //       ((-2 g) + sq[i]) + sq[j] with the additions in the other order; each is computed as written,
-//       so no rounding differs from numpy's. Prim's loop is hdbscan's: first minimum on ties.
+//       so no rounding differs from numpy's. Prim's loop is hdbscan's: first minimum on ties; with
+//       AVX-512 it is one fused pass per row that takes square roots only where a key may fall
+//       (prim_avx512). portable=True runs the first implementation (core_distances_select, then
+//       prim_scalar), which the tests compare with the default bit for bit.
+//   core_distances2(g, sq, k, portable=False) -> [n] f64, the squared core distances c2 alone.
 //   label(sorted_mst [n-1, 3] f64) -> [n-1, 4] f64, hdbscan's label (union-find relabelling).
 //   condense_tree(slt [n-1, 4] f64, min_cluster_size) -> (parent, child, lambda_val, child_size),
 //       the columns of hdbscan's condense_tree, row for row.
@@ -28,26 +32,78 @@
 #include <stdexcept>
 #include <vector>
 
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
+
 namespace py = pybind11;
 
 namespace {
 
 // The k-th smallest (1-based) of the n - 1 off-diagonal values of row j of d2 (the diagonal, the
-// smallest value, is index 0 of numpy's partition, so this is its index k). Exact selection: the
-// k-th smallest of the first m values bounds it from above, the values not above that bound are
-// gathered (about k n / m of them) and nth_element picks from those.
+// smallest value, is index 0 of numpy's partition, so this is its index k). Only the value is used,
+// and the k-th smallest of a multiset does not depend on the order in which it is read, so any exact
+// selection gives the same bits. Here: the k-th smallest of a window of 2 w + 1 indices around j
+// bounds it from above (the samples are in pixel order, so near indices are often near in feature
+// space and the bound is tight: about 5k values of a 3000-point row of a rendered view are not above
+// it, against about 23k for the first m values of the row that core_distances_select takes), the
+// values not above the bound are gathered (AVX-512 compress-stores) and nth_element picks from those.
+inline double d2_col(const double* gj, const double* sq, double sj, int64_t i) {
+    double t = -2.0 * gj[i];
+    t = t + sq[i];
+    return t + sj;  // d2[i, j] = ((-2 g[i,j]) + sq[i]) + sq[j], g[i,j] == g[j,i]
+}
+
 void core_distances(const double* g, const double* sq, int64_t n, int64_t k, double* c2) {
+    constexpr double INF = std::numeric_limits<double>::infinity();
+    const int64_t w = std::max<int64_t>(4 * k, 64);  // the window around j
+    std::vector<double> row(n + 8), win(2 * w + 1), keep(n + 8);
+    for (int64_t j = 0; j < n; ++j) {
+        const double* gj = g + j * n;
+        const double sj = sq[j];
+        for (int64_t i = 0; i < n; ++i) row[i] = d2_col(gj, sq, sj, i);  // vectorises
+        row[j] = INF;  // k <= n - 1 finite values remain
+        const int64_t lo = std::max<int64_t>(0, std::min<int64_t>(j - w, n - (2 * w + 1)));
+        const int64_t hi = std::min<int64_t>(n, lo + 2 * w + 1);  // [lo, hi) holds j and >= k + 1 values
+        double kth;
+        if (hi - lo == n) {
+            std::nth_element(row.begin(), row.begin() + (k - 1), row.begin() + n);
+            kth = row[k - 1];
+        } else {
+            std::copy(row.begin() + lo, row.begin() + hi, win.begin());
+            std::nth_element(win.begin(), win.begin() + (k - 1), win.begin() + (hi - lo));
+            const double bound = win[k - 1];  // >= the k-th smallest of the whole row
+            int64_t c = 0, i = 0;
+#if defined(__AVX512F__)
+            const __m512d vb = _mm512_set1_pd(bound);
+            for (; i + 8 <= n; i += 8) {  // compress-store the values <= bound
+                const __m512d v = _mm512_loadu_pd(row.data() + i);
+                const __mmask8 mk = _mm512_cmp_pd_mask(v, vb, _CMP_LE_OQ);
+                _mm512_mask_compressstoreu_pd(keep.data() + c, mk, v);
+                c += __builtin_popcount((unsigned)mk);
+            }
+#endif
+            for (; i < n; ++i) {  // branch-free gather of the values <= bound
+                keep[c] = row[i];
+                c += row[i] <= bound;
+            }
+            std::nth_element(keep.begin(), keep.begin() + (k - 1), keep.begin() + c);
+            kth = keep[k - 1];
+        }
+        c2[j] = kth > 0.0 ? kth : 0.0;  // np.maximum(d2, 0) before the order statistic
+    }
+}
+
+// The first implementation of core_distances (nth_element over a bounded gather), kept as the check
+// of the one above (tests/test_eval_fast_paths.py compares them).
+void core_distances_select(const double* g, const double* sq, int64_t n, int64_t k, double* c2) {
     constexpr double INF = std::numeric_limits<double>::infinity();
     const int64_t m = std::min<int64_t>(n, std::max<int64_t>(8 * k, 256));
     std::vector<double> row(n), head(m), keep(n);
     for (int64_t j = 0; j < n; ++j) {
         const double* gj = g + j * n;
         const double sj = sq[j];
-        for (int64_t i = 0; i < n; ++i) {
-            double t = -2.0 * gj[i];
-            t = t + sq[i];
-            row[i] = t + sj;  // d2[i, j] = ((-2 g[i,j]) + sq[i]) + sq[j], g[i,j] == g[j,i]
-        }
+        for (int64_t i = 0; i < n; ++i) row[i] = d2_col(gj, sq, sj, i);
         row[j] = INF;  // k <= n - 1 finite values remain
         double kth;
         if (m == n) {
@@ -72,7 +128,7 @@ void core_distances(const double* g, const double* sq, int64_t n, int64_t k, dou
 // hdbscan's mst_linkage_core on the mutual reachability sqrt(max(d2[i,j], c2[i], c2[j])), one row at
 // a time. Nodes in the tree keep an infinite key, so that the update and the search need no test;
 // the search takes the first minimum, as hdbscan's strict '<' does.
-void prim(const double* g, const double* sq, const double* c2, int64_t n, double* out) {
+void prim_scalar(const double* g, const double* sq, const double* c2, int64_t n, double* out) {
     constexpr double INF = std::numeric_limits<double>::infinity();
     std::vector<double> cur(n, DBL_MAX), dist(n);
     std::vector<int64_t> src(n, 0);
@@ -107,6 +163,83 @@ void prim(const double* g, const double* sq, const double* c2, int64_t n, double
         out[3 * (it - 1) + 2] = best;
         node = best_node;
     }
+}
+
+#if defined(__AVX512F__)
+// The same loop in one fused pass per row with AVX-512, the same bits. Each key cur[j] (a distance,
+// as hdbscan keeps it) has beside it the squared value curT[j] it is the square root of (+inf while
+// cur[j] is DBL_MAX, -inf in the tree). sqrt is monotone and correctly rounded, so t >= curT[j]
+// implies sqrt(t) >= cur[j]: only where t < curT[j] is the square root taken and compared with
+// cur[j] exactly as hdbscan compares (strict '<'), so the keys and sources are hdbscan's. The first
+// minimum of the keys: each lane keeps its first strict minimum, then the smallest index among the
+// lanes that hold the overall minimum. Arrays are padded to a multiple of 8 with keys that never win.
+void prim_avx512(const double* g, const double* sq_in, const double* c2_in, int64_t n, double* out) {
+    constexpr double INF = std::numeric_limits<double>::infinity();
+    const int64_t np = (n + 7) & ~int64_t(7);
+    std::vector<double> cur(np, INF), curT(np, -INF), sq(np, 0.0), c2(np, 0.0);
+    std::vector<int64_t> src(np, 0);
+    std::fill(cur.begin(), cur.begin() + n, DBL_MAX);
+    std::fill(curT.begin(), curT.begin() + n, INF);
+    std::copy(sq_in, sq_in + n, sq.begin());
+    std::copy(c2_in, c2_in + n, c2.begin());
+    const int64_t nfull = n & ~int64_t(7);
+    const __mmask8 tail = (__mmask8)((1u << (n - nfull)) - 1u);
+    const __m512d m2 = _mm512_set1_pd(-2.0);
+    const __m512i step = _mm512_set1_epi64(8);
+    const __m512i lane = _mm512_set_epi64(7, 6, 5, 4, 3, 2, 1, 0);
+    int64_t node = 0;
+    for (int64_t it = 1; it < n; ++it) {
+        cur[node] = INF;  // in the tree
+        curT[node] = -INF;
+        const double* gu = g + node * n;
+        const __m512d su = _mm512_set1_pd(sq[node]), cu = _mm512_set1_pd(c2[node]);
+        const __m512i vnode = _mm512_set1_epi64(node);
+        __m512d bestv = _mm512_set1_pd(DBL_MAX);
+        __m512i besti = _mm512_setzero_si512();
+        __m512i idx = lane;
+        for (int64_t j0 = 0; j0 < np; j0 += 8) {
+            const __m512d gv = j0 < nfull ? _mm512_loadu_pd(gu + j0) : _mm512_maskz_loadu_pd(tail, gu + j0);
+            __m512d t = _mm512_mul_pd(m2, gv);
+            t = _mm512_add_pd(t, su);
+            t = _mm512_add_pd(t, _mm512_loadu_pd(sq.data() + j0));  // d2[node, j]
+            t = _mm512_max_pd(t, _mm512_loadu_pd(c2.data() + j0));   // t > c2 ? t : c2 (second on ties)
+            t = _mm512_max_pd(t, cu);
+            __m512d c = _mm512_loadu_pd(cur.data() + j0);
+            const __m512d ct = _mm512_loadu_pd(curT.data() + j0);
+            const __mmask8 maybe = _mm512_cmp_pd_mask(t, ct, _CMP_LT_OQ);
+            if (maybe) {
+                const __m512d d = _mm512_sqrt_pd(t);
+                const __mmask8 lower = maybe & _mm512_cmp_pd_mask(d, c, _CMP_LT_OQ);
+                c = _mm512_mask_blend_pd(lower, c, d);
+                _mm512_storeu_pd(cur.data() + j0, c);
+                _mm512_storeu_pd(curT.data() + j0, _mm512_mask_blend_pd(lower, ct, t));
+                _mm512_mask_storeu_epi64(src.data() + j0, lower, vnode);
+            }
+            const __mmask8 lt = _mm512_cmp_pd_mask(c, bestv, _CMP_LT_OQ);
+            bestv = _mm512_mask_blend_pd(lt, bestv, c);
+            besti = _mm512_mask_blend_epi64(lt, besti, idx);
+            idx = _mm512_add_epi64(idx, step);
+        }
+        const double best = _mm512_reduce_min_pd(bestv);
+        int64_t best_node = 0;
+        if (best < DBL_MAX) {
+            const __mmask8 at = _mm512_cmp_pd_mask(bestv, _mm512_set1_pd(best), _CMP_EQ_OQ);
+            best_node = _mm512_mask_reduce_min_epi64(at, besti);
+        }
+        out[3 * (it - 1) + 0] = (double)src[best_node];
+        out[3 * (it - 1) + 1] = (double)best_node;
+        out[3 * (it - 1) + 2] = best;
+        node = best_node;
+    }
+}
+#endif
+
+void prim(const double* g, const double* sq, const double* c2, int64_t n, double* out, bool portable) {
+#if defined(__AVX512F__)
+    if (!portable) return prim_avx512(g, sq, c2, n, out);
+#endif
+    (void)portable;
+    prim_scalar(g, sq, c2, n, out);
 }
 
 void label(const double* L, int64_t m, double* out) {
@@ -205,7 +338,7 @@ void condense(const double* h, int64_t m, int64_t min_cluster_size, Condensed& c
 
 using F64 = py::array_t<double, py::array::c_style>;
 
-py::array_t<double> mst_py(const F64& g, const F64& sq, int64_t k) {
+py::array_t<double> mst_py(const F64& g, const F64& sq, int64_t k, bool portable) {
     if (g.ndim() != 2 || g.shape(0) != g.shape(1)) throw std::invalid_argument("_hdbscan_core.mst: g must be [n, n]");
     const int64_t n = g.shape(0);
     if (sq.ndim() != 1 || sq.shape(0) != n) throw std::invalid_argument("_hdbscan_core.mst: sq must be [n]");
@@ -216,8 +349,29 @@ py::array_t<double> mst_py(const F64& g, const F64& sq, int64_t k) {
     {
         py::gil_scoped_release release;
         std::vector<double> c2(n);
-        core_distances(pg, ps, n, k, c2.data());
-        prim(pg, ps, c2.data(), n, po);
+        if (portable)
+            core_distances_select(pg, ps, n, k, c2.data());
+        else
+            core_distances(pg, ps, n, k, c2.data());
+        prim(pg, ps, c2.data(), n, po, portable);
+    }
+    return out;
+}
+
+py::array_t<double> core2_py(const F64& g, const F64& sq, int64_t k, bool portable) {
+    if (g.ndim() != 2 || g.shape(0) != g.shape(1)) throw std::invalid_argument("_hdbscan_core.core_distances2: g must be [n, n]");
+    const int64_t n = g.shape(0);
+    if (sq.ndim() != 1 || sq.shape(0) != n) throw std::invalid_argument("_hdbscan_core.core_distances2: sq must be [n]");
+    if (n < 2 || k < 1 || k > n - 1) throw std::invalid_argument("_hdbscan_core.core_distances2: expected n >= 2, 1 <= k <= n - 1");
+    py::array_t<double> out(n);
+    const double *pg = g.data(), *ps = sq.data();
+    double* po = out.mutable_data();
+    {
+        py::gil_scoped_release release;
+        if (portable)
+            core_distances_select(pg, ps, n, k, po);
+        else
+            core_distances(pg, ps, n, k, po);
     }
     return out;
 }
@@ -274,7 +428,15 @@ py::tuple condense_py(const F64& h, int64_t min_cluster_size) {
 
 PYBIND11_MODULE(_hdbscan_core, mod) {
     mod.doc() = "HDBSCAN's generic single-linkage tree from a Gram matrix (see h2g_points/utils/csrc/hdbscan_core.cpp)";
-    mod.def("mst", &mst_py, py::arg("g").noconvert(), py::arg("sq").noconvert(), py::arg("k"));
+    mod.def("mst", &mst_py, py::arg("g").noconvert(), py::arg("sq").noconvert(), py::arg("k"),
+            py::arg("portable") = false);
+#if defined(__AVX512F__)
+    mod.attr("simd") = "avx512";
+#else
+    mod.attr("simd") = "portable";
+#endif
+    mod.def("core_distances2", &core2_py, py::arg("g").noconvert(), py::arg("sq").noconvert(), py::arg("k"),
+            py::arg("portable") = false);
     mod.def("label", &label_py, py::arg("sorted_mst").noconvert());
     mod.def("condense_tree", &condense_py, py::arg("single_linkage_tree").noconvert(), py::arg("min_cluster_size"));
 }
