@@ -97,6 +97,19 @@ def test_native_fast_loops_equal_the_first_implementation_bit_for_bit(kind):
             assert np.array_equal(core.mst(g, sq, k), core.mst(g, sq, k, portable=True)), (kind, n, k)
 
 
+def test_gram_equals_numpys_matmul_bit_for_bit(monkeypatch):
+    """``hdbscan_tree.gram`` (numpy's own syrk through ctypes, the triangle copied in tiles) is
+    ``np.matmul(x, x.T)``, on every size (the ctypes path is forced down to 2 points)."""
+    from h2g_points.utils import hdbscan_tree
+
+    monkeypatch.setattr(hdbscan_tree, "_GRAM_MIN_POINTS", 2)
+    rng = np.random.default_rng(3)
+    for n, d in ((2, 1), (3, 5), (63, 64), (64, 7), (65, 256), (130, 33), (700, 256)):
+        x = (rng.normal(size=(n, d)) * 10.0 ** rng.integers(-3, 3)).astype(np.float32).astype(np.float64)
+        out = np.full((n, n), np.nan)
+        assert np.array_equal(hdbscan_tree.gram(x, out), np.matmul(x, x.T)), (n, d)
+
+
 @pytest.mark.parametrize("kind", ["gauss", "ties", "duplicates"])
 def test_condense_equals_hdbscans_condense_tree_row_for_row(kind):
     from hdbscan._hdbscan_tree import condense_tree

@@ -82,6 +82,63 @@ class Workspace:
         return self._buf[: n * n].reshape(n, n)
 
 
+_SYRK: object | None = None
+_SYRK_TRIED = False
+_GRAM_MIN_POINTS = 512
+
+
+def _numpy_syrk():
+    """numpy's own ``cblas_dsyrk`` (the function its matmul calls for ``x @ x.T``), from the OpenBLAS
+    that numpy's wheel bundles (``numpy.libs/libscipy_openblas64_*.so``, ``scipy_cblas_dsyrk64_``), or
+    None when numpy was built against another BLAS or the library is not found."""
+    global _SYRK, _SYRK_TRIED
+    if _SYRK_TRIED:
+        return _SYRK
+    _SYRK_TRIED = True
+    try:
+        import ctypes
+        import glob
+
+        blas = np.__config__.CONFIG["Build Dependencies"]["blas"]
+        if blas.get("name") != "scipy-openblas" or "USE64BITINT" not in str(blas.get("openblas configuration")):
+            return None
+        libs = glob.glob(os.path.join(os.path.dirname(os.path.dirname(np.__file__)), "numpy.libs", "libscipy_openblas64_*.so"))
+        if len(libs) != 1:
+            return None
+        f = ctypes.CDLL(libs[0]).scipy_cblas_dsyrk64_  # numpy has loaded it: the same handle
+        i32, i64, dbl, ptr = ctypes.c_int, ctypes.c_int64, ctypes.c_double, ctypes.c_void_p
+        f.argtypes = [i32, i32, i32, i64, i64, dbl, ptr, i64, dbl, ptr, i64]
+        f.restype = None
+        _SYRK = f
+    except (AttributeError, KeyError, OSError, TypeError):
+        _SYRK = None
+    return _SYRK
+
+
+def gram(x: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``np.matmul(x, x.T, out=out)`` for C-contiguous float64 ``x`` [n, d], bit for bit: numpy's matmul
+    calls ``cblas_dsyrk(RowMajor, Upper, NoTrans, n, d, 1, x, d, 0, out, n)`` and copies the upper
+    triangle into the lower one with a column-strided loop; this calls the same function of the same
+    library and copies the triangle in tiles (the compiled core's ``fill_lower``), 10-20 ms less at
+    n = 3000. ``np.matmul`` below ``_GRAM_MIN_POINTS`` points (the call through ctypes costs more than
+    the copy saves) and where either is missing."""
+    core = native_core()
+    syrk = _numpy_syrk() if core is not None and hasattr(core, "fill_lower") else None
+    n, d = x.shape
+    if (
+        syrk is None
+        or n < _GRAM_MIN_POINTS
+        or not (x.flags.c_contiguous and out.flags.c_contiguous and x.flags.aligned and out.flags.aligned)
+        or out.shape != (n, n)
+        or x.dtype != np.float64
+        or out.dtype != np.float64
+    ):
+        return np.matmul(x, x.T, out=out)
+    syrk(101, 121, 111, n, d, 1.0, x.ctypes.data, max(d, 1), 0.0, out.ctypes.data, n)
+    core.fill_lower(out)
+    return out
+
+
 def _block_rows(n: int) -> int:
     return max(8, (1 << 16) // max(1, n))  # ~512 KiB of float64 per block
 
@@ -107,7 +164,10 @@ def generic_single_linkage(
         raise ValueError(f"generic_single_linkage: expected at least 2 points, got {n}")
     k = max(1, min(n - 1, int(min_samples)))  # hdbscan.hdbscan() and mutual_reachability() clamp so
     g = (workspace or Workspace()).matrix(n)
-    np.matmul(x, x.T, out=g)  # the product sklearn's euclidean_distances takes (symmetric: syrk)
+    if core is not None:
+        gram(x, g)  # the product sklearn's euclidean_distances takes (numpy's syrk), bit for bit
+    else:
+        np.matmul(x, x.T, out=g)  # the product sklearn's euclidean_distances takes (symmetric: syrk)
     sq = np.einsum("ij,ij->i", x, x)  # sklearn's row_norms(squared=True)
     if core is not None:
         mst = core.mst(g, sq, k)

@@ -16,6 +16,8 @@
 //       (prim_avx512). portable=True runs the first implementation (core_distances_select, then
 //       prim_scalar), which the tests compare with the default bit for bit.
 //   core_distances2(g, sq, k, portable=False) -> [n] f64, the squared core distances c2 alone.
+//   fill_lower(g [n,n] f64): the upper triangle copied into the lower one, in place (numpy's matmul
+//       does this after its syrk; hdbscan_tree.gram calls the same syrk, then this).
 //   label(sorted_mst [n-1, 3] f64) -> [n-1, 4] f64, hdbscan's label (union-find relabelling).
 //   condense_tree(slt [n-1, 4] f64, min_cluster_size) -> (parent, child, lambda_val, child_size),
 //       the columns of hdbscan's condense_tree, row for row.
@@ -376,6 +378,24 @@ py::array_t<double> core2_py(const F64& g, const F64& sq, int64_t k, bool portab
     return out;
 }
 
+// Copy the upper triangle of g [n, n] into its lower triangle (what numpy's matmul does after its
+// syrk, as plain copies, so the same bits), in 64 x 64 tiles rather than numpy's column-strided loop.
+void fill_lower_py(py::array_t<double, py::array::c_style> g) {
+    if (g.ndim() != 2 || g.shape(0) != g.shape(1)) throw std::invalid_argument("_hdbscan_core.fill_lower: g must be [n, n]");
+    const int64_t n = g.shape(0);
+    double* p = g.mutable_data();
+    py::gil_scoped_release release;
+    constexpr int64_t B = 64;
+    for (int64_t i0 = 0; i0 < n; i0 += B) {
+        const int64_t i1 = std::min(n, i0 + B);
+        for (int64_t j0 = i0; j0 < n; j0 += B) {  // tile rows i0..i1 of the upper part, cols j0..j1
+            const int64_t j1 = std::min(n, j0 + B);
+            for (int64_t i = i0; i < i1; ++i)
+                for (int64_t j = std::max(j0, i + 1); j < j1; ++j) p[j * n + i] = p[i * n + j];
+        }
+    }
+}
+
 py::array_t<double> label_py(const F64& L) {
     if (L.ndim() != 2 || L.shape(1) != 3) throw std::invalid_argument("_hdbscan_core.label: expected [m, 3]");
     const int64_t m = L.shape(0);
@@ -437,6 +457,7 @@ PYBIND11_MODULE(_hdbscan_core, mod) {
 #endif
     mod.def("core_distances2", &core2_py, py::arg("g").noconvert(), py::arg("sq").noconvert(), py::arg("k"),
             py::arg("portable") = false);
+    mod.def("fill_lower", &fill_lower_py, py::arg("g").noconvert());
     mod.def("label", &label_py, py::arg("sorted_mst").noconvert());
     mod.def("condense_tree", &condense_py, py::arg("single_linkage_tree").noconvert(), py::arg("min_cluster_size"));
 }
