@@ -106,8 +106,20 @@ def test_gram_equals_numpys_matmul_bit_for_bit(monkeypatch):
     rng = np.random.default_rng(3)
     for n, d in ((2, 1), (3, 5), (63, 64), (64, 7), (65, 256), (130, 33), (700, 256)):
         x = (rng.normal(size=(n, d)) * 10.0 ** rng.integers(-3, 3)).astype(np.float32).astype(np.float64)
+        ref = np.matmul(x, x.T)
         out = np.full((n, n), np.nan)
-        assert np.array_equal(hdbscan_tree.gram(x, out), np.matmul(x, x.T)), (n, d)
+        hdbscan_tree.gram(x, out)
+        assert np.array_equal(out, ref), (n, d)
+        core = native_core()
+        if core is None or not hdbscan_tree.gram(x, out := np.full((n, n), np.nan), upper_only=True):
+            continue
+        sq = np.einsum("ij,ij->i", x, x)
+        k = min(n - 1, 3)
+        mst = core.mst(out, sq, k, upper_only=True)  # fills the lower triangle as it goes
+        assert np.array_equal(out, ref), (n, d)
+        assert np.array_equal(mst, core.mst(ref, sq, k)), (n, d)
+        out = np.triu(ref)
+        assert np.array_equal(core.mst(out, sq, k, portable=True, upper_only=True), core.mst(ref, sq, k))
 
 
 @pytest.mark.parametrize("kind", ["gauss", "ties", "duplicates"])

@@ -115,13 +115,16 @@ def _numpy_syrk():
     return _SYRK
 
 
-def gram(x: np.ndarray, out: np.ndarray) -> np.ndarray:
+def gram(x: np.ndarray, out: np.ndarray, upper_only: bool = False) -> bool:
     """``np.matmul(x, x.T, out=out)`` for C-contiguous float64 ``x`` [n, d], bit for bit: numpy's matmul
     calls ``cblas_dsyrk(RowMajor, Upper, NoTrans, n, d, 1, x, d, 0, out, n)`` and copies the upper
     triangle into the lower one with a column-strided loop; this calls the same function of the same
     library and copies the triangle in tiles (the compiled core's ``fill_lower``), 10-20 ms less at
     n = 3000. ``np.matmul`` below ``_GRAM_MIN_POINTS`` points (the call through ctypes costs more than
-    the copy saves) and where either is missing."""
+    the copy saves) and where either is missing.
+
+    upper_only: leave the lower triangle to the caller (``_hdbscan_core.mst(..., upper_only=True)``
+    fills it as it reads). Returns True when only the upper triangle was written."""
     core = native_core()
     syrk = _numpy_syrk() if core is not None and hasattr(core, "fill_lower") else None
     n, d = x.shape
@@ -133,10 +136,13 @@ def gram(x: np.ndarray, out: np.ndarray) -> np.ndarray:
         or x.dtype != np.float64
         or out.dtype != np.float64
     ):
-        return np.matmul(x, x.T, out=out)
+        np.matmul(x, x.T, out=out)
+        return False
     syrk(101, 121, 111, n, d, 1.0, x.ctypes.data, max(d, 1), 0.0, out.ctypes.data, n)
+    if upper_only:
+        return True
     core.fill_lower(out)
-    return out
+    return False
 
 
 def _block_rows(n: int) -> int:
@@ -164,13 +170,14 @@ def generic_single_linkage(
         raise ValueError(f"generic_single_linkage: expected at least 2 points, got {n}")
     k = max(1, min(n - 1, int(min_samples)))  # hdbscan.hdbscan() and mutual_reachability() clamp so
     g = (workspace or Workspace()).matrix(n)
-    if core is not None:
-        gram(x, g)  # the product sklearn's euclidean_distances takes (numpy's syrk), bit for bit
+    upper = False
+    if core is not None:  # the product sklearn's euclidean_distances takes (numpy's syrk), bit for bit
+        upper = gram(x, g, upper_only=hasattr(core, "fill_lower"))
     else:
         np.matmul(x, x.T, out=g)  # the product sklearn's euclidean_distances takes (symmetric: syrk)
     sq = np.einsum("ij,ij->i", x, x)  # sklearn's row_norms(squared=True)
     if core is not None:
-        mst = core.mst(g, sq, k)
+        mst = core.mst(g, sq, k, upper_only=True) if upper else core.mst(g, sq, k)
         mst = mst[np.argsort(mst.T[2]), :]  # as hdbscan's _hdbscan_generic sorts (same kind, same ties)
         return core.label(mst)
     return _numpy_single_linkage(g, sq, k)

@@ -3,7 +3,7 @@
 // h2g_points/utils/hdbscan_tree.py (itself checked against hdbscan.HDBSCAN(algorithm="generic"));
 // tests/test_eval_fast_paths.py compares all three.
 //
-//   mst(g [n,n] f64, sq [n] f64, k, portable=False) -> [n-1, 3] f64 (source, new node, distance), hdbscan's
+//   mst(g [n,n] f64, sq [n] f64, k, portable=False, upper_only=False) -> [n-1, 3] f64 (source, new node, distance), hdbscan's
 //       mst_linkage_core on the mutual-reachability matrix, which is never formed: with
 //       d2[i,j] = ((-2 g[i,j]) + sq[i]) + sq[j] (sklearn's euclidean_distances: g = X X^T from BLAS,
 //       sq the squared row norms), the squared core distance c2[j] is the k-th smallest of column j
@@ -15,6 +15,8 @@
 //       AVX-512 it is one fused pass per row that takes square roots only where a key may fall
 //       (prim_avx512). portable=True runs the first implementation (core_distances_select, then
 //       prim_scalar), which the tests compare with the default bit for bit.
+//       upper_only=True: only the upper triangle of g is set (cblas_dsyrk's output); the lower one is
+//       filled in place (the same copies numpy's matmul makes) just before core_distances reads it.
 //   core_distances2(g, sq, k, portable=False) -> [n] f64, the squared core distances c2 alone.
 //   fill_lower(g [n,n] f64): the upper triangle copied into the lower one, in place (numpy's matmul
 //       does this after its syrk; hdbscan_tree.gram calls the same syrk, then this).
@@ -56,11 +58,24 @@ inline double d2_col(const double* gj, const double* sq, double sj, int64_t i) {
     return t + sj;  // d2[i, j] = ((-2 g[i,j]) + sq[i]) + sq[j], g[i,j] == g[j,i]
 }
 
-void core_distances(const double* g, const double* sq, int64_t n, int64_t k, double* c2) {
+// Rows [j0, j1) of the lower triangle from the upper one: g[j, i] = g[i, j] for i < j (plain copies).
+// Read as 32-wide column strips of the upper rows, written into rows that the caller reads next.
+void fill_lower_rows(double* g, int64_t n, int64_t j0, int64_t j1) {
+    for (int64_t i = 0; i < j1; ++i) {
+        const double* src = g + i * n;
+        for (int64_t j = std::max(j0, i + 1); j < j1; ++j) g[j * n + i] = src[j];
+    }
+}
+
+// upper_only: only the upper triangle of g holds the Gram matrix (cblas_dsyrk's output); the lower
+// triangle is filled here, 32 rows at a time just before they are read (then Prim's loop reads the
+// whole matrix), instead of a separate pass over the matrix.
+void core_distances(double* g, const double* sq, int64_t n, int64_t k, double* c2, bool upper_only = false) {
     constexpr double INF = std::numeric_limits<double>::infinity();
     const int64_t w = std::max<int64_t>(4 * k, 64);  // the window around j
     std::vector<double> row(n + 8), win(2 * w + 1), keep(n + 8);
     for (int64_t j = 0; j < n; ++j) {
+        if (upper_only && j % 32 == 0) fill_lower_rows(g, n, j, std::min<int64_t>(n, j + 32));
         const double* gj = g + j * n;
         const double sj = sq[j];
         for (int64_t i = 0; i < n; ++i) row[i] = d2_col(gj, sq, sj, i);  // vectorises
@@ -340,21 +355,25 @@ void condense(const double* h, int64_t m, int64_t min_cluster_size, Condensed& c
 
 using F64 = py::array_t<double, py::array::c_style>;
 
-py::array_t<double> mst_py(const F64& g, const F64& sq, int64_t k, bool portable) {
+py::array_t<double> mst_py(F64 g, const F64& sq, int64_t k, bool portable, bool upper_only) {
     if (g.ndim() != 2 || g.shape(0) != g.shape(1)) throw std::invalid_argument("_hdbscan_core.mst: g must be [n, n]");
     const int64_t n = g.shape(0);
     if (sq.ndim() != 1 || sq.shape(0) != n) throw std::invalid_argument("_hdbscan_core.mst: sq must be [n]");
     if (n < 2 || k < 1 || k > n - 1) throw std::invalid_argument("_hdbscan_core.mst: expected n >= 2, 1 <= k <= n - 1");
     py::array_t<double> out({n - 1, (int64_t)3});
-    const double *pg = g.data(), *ps = sq.data();
+    if (upper_only && !g.writeable()) throw std::invalid_argument("_hdbscan_core.mst: upper_only needs a writeable g");
+    double* pg = upper_only ? g.mutable_data() : const_cast<double*>(g.data());  // written only if upper_only
+    const double* ps = sq.data();
     double* po = out.mutable_data();
     {
         py::gil_scoped_release release;
         std::vector<double> c2(n);
-        if (portable)
+        if (portable) {
+            if (upper_only) fill_lower_rows(pg, n, 0, n);
             core_distances_select(pg, ps, n, k, c2.data());
-        else
-            core_distances(pg, ps, n, k, c2.data());
+        } else {
+            core_distances(pg, ps, n, k, c2.data(), upper_only);
+        }
         prim(pg, ps, c2.data(), n, po, portable);
     }
     return out;
@@ -373,7 +392,7 @@ py::array_t<double> core2_py(const F64& g, const F64& sq, int64_t k, bool portab
         if (portable)
             core_distances_select(pg, ps, n, k, po);
         else
-            core_distances(pg, ps, n, k, po);
+            core_distances(const_cast<double*>(pg), ps, n, k, po);  // not written (upper_only is false)
     }
     return out;
 }
@@ -449,7 +468,7 @@ py::tuple condense_py(const F64& h, int64_t min_cluster_size) {
 PYBIND11_MODULE(_hdbscan_core, mod) {
     mod.doc() = "HDBSCAN's generic single-linkage tree from a Gram matrix (see h2g_points/utils/csrc/hdbscan_core.cpp)";
     mod.def("mst", &mst_py, py::arg("g").noconvert(), py::arg("sq").noconvert(), py::arg("k"),
-            py::arg("portable") = false);
+            py::arg("portable") = false, py::arg("upper_only") = false);
 #if defined(__AVX512F__)
     mod.attr("simd") = "avx512";
 #else
