@@ -14,7 +14,10 @@ bit for bit, with less work: the same BLAS product ``X X^T`` and the same arithm
 
 - ``backend="native"`` (``h2g_points.utils._hdbscan_core``, from ``csrc/hdbscan_core.cpp``): core
   distances and hdbscan's Prim's loop straight from the Gram matrix (the mutual-reachability matrix
-  is never formed), hdbscan's ``label`` and ``condense_tree``, without the GIL;
+  is never formed; AVX-512 loops where built with it, the same bits), hdbscan's ``label`` and
+  ``condense_tree``, without the GIL; the Gram matrix from numpy's own ``cblas_dsyrk`` through
+  ctypes (:func:`gram`), its lower triangle copied by the core as it reads the rows, instead of
+  numpy's column-strided copy;
 - ``backend="numpy"`` (the fallback and the specification): core distances by a row-wise partition
   of the transposed formula in cache-sized blocks (instead of a column-strided partition), the
   mutual-reachability matrix in one blocked pass, then hdbscan's own ``mst_linkage_core`` and
@@ -100,9 +103,15 @@ def _numpy_syrk():
         import glob
 
         blas = np.__config__.CONFIG["Build Dependencies"]["blas"]
-        if blas.get("name") != "scipy-openblas" or "USE64BITINT" not in str(blas.get("openblas configuration")):
+        if blas.get("name") != "scipy-openblas" or "USE64BITINT" not in str(
+            blas.get("openblas configuration")
+        ):
             return None
-        libs = glob.glob(os.path.join(os.path.dirname(os.path.dirname(np.__file__)), "numpy.libs", "libscipy_openblas64_*.so"))
+        libs = glob.glob(
+            os.path.join(
+                os.path.dirname(os.path.dirname(np.__file__)), "numpy.libs", "libscipy_openblas64_*.so"
+            )
+        )
         if len(libs) != 1:
             return None
         f = ctypes.CDLL(libs[0]).scipy_cblas_dsyrk64_  # numpy has loaded it: the same handle
