@@ -75,6 +75,53 @@ def test_generic_single_linkage_equals_hdbscan_bit_for_bit(kind, seed, backend):
         assert np.array_equal(got, ref), (kind, seed, n, d, ms)
 
 
+@pytest.mark.parametrize("kind", ["gauss", "ties", "duplicates", "clusters"])
+def test_native_fast_loops_equal_the_first_implementation_bit_for_bit(kind):
+    """The compiled core's windowed core distances and fused (AVX-512) Prim's loop against its first
+    implementation (``portable=True``: nth_element over a bounded gather, the scalar loop), on sizes
+    around the SIMD width and the window, every k up to n - 1 at the small sizes."""
+    _backend("native")
+    core = native_core()
+    if not hasattr(core, "core_distances2"):
+        pytest.skip("the compiled core predates core_distances2 (rebuild it)")
+    rng = np.random.default_rng(7)
+    for n in (2, 3, 8, 9, 17, 64, 250, 251, 263, 700):
+        x = _points(kind, n, int(rng.integers(2, 12)), n)
+        g = x @ x.T
+        sq = np.einsum("ij,ij->i", x, x)
+        ks = range(1, n) if n <= 17 else (1, 2, 30, 121, n - 1)
+        for k in (k for k in ks if k <= n - 1):
+            a = core.core_distances2(g, sq, k)
+            b = core.core_distances2(g, sq, k, portable=True)
+            assert np.array_equal(a, b), (kind, n, k)
+            assert np.array_equal(core.mst(g, sq, k), core.mst(g, sq, k, portable=True)), (kind, n, k)
+
+
+def test_gram_equals_numpys_matmul_bit_for_bit(monkeypatch):
+    """``hdbscan_tree.gram`` (numpy's own syrk through ctypes, the triangle copied in tiles) is
+    ``np.matmul(x, x.T)``, on every size (the ctypes path is forced down to 2 points)."""
+    from h2g_points.utils import hdbscan_tree
+
+    monkeypatch.setattr(hdbscan_tree, "_GRAM_MIN_POINTS", 2)
+    rng = np.random.default_rng(3)
+    for n, d in ((2, 1), (3, 5), (63, 64), (64, 7), (65, 256), (130, 33), (700, 256)):
+        x = (rng.normal(size=(n, d)) * 10.0 ** rng.integers(-3, 3)).astype(np.float32).astype(np.float64)
+        ref = np.matmul(x, x.T)
+        out = np.full((n, n), np.nan)
+        hdbscan_tree.gram(x, out)
+        assert np.array_equal(out, ref), (n, d)
+        core = native_core()
+        if core is None or not hdbscan_tree.gram(x, out := np.full((n, n), np.nan), upper_only=True):
+            continue
+        sq = np.einsum("ij,ij->i", x, x)
+        k = min(n - 1, 3)
+        mst = core.mst(out, sq, k, upper_only=True)  # fills the lower triangle as it goes
+        assert np.array_equal(out, ref), (n, d)
+        assert np.array_equal(mst, core.mst(ref, sq, k)), (n, d)
+        out = np.triu(ref)
+        assert np.array_equal(core.mst(out, sq, k, portable=True, upper_only=True), core.mst(ref, sq, k))
+
+
 @pytest.mark.parametrize("kind", ["gauss", "ties", "duplicates"])
 def test_condense_equals_hdbscans_condense_tree_row_for_row(kind):
     from hdbscan._hdbscan_tree import condense_tree
