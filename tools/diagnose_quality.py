@@ -190,6 +190,76 @@ def proposals_table(results: dict) -> str:
     return "\n".join(lines)
 
 
+def compare_table(named: list[tuple[str, dict]]) -> str:
+    """Markdown: runs of the same presets and seeds with other settings side by side, ``named`` a list
+    of (name, results) as :func:`proposals_table` takes them; groups per named level against the
+    ground truth's (means over seeds)."""
+    lines = [
+        "| scene | settings | root precision group | Completeness | same level group / object / part "
+        "| any level (mean) | groups per level (truth) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    keys = sorted({k for _, res in named for k in res}, key=lambda k: (k[0], k[1]))
+    for key in keys:
+        for name, res in named:
+            rs = res.get(key)
+            if not rs:
+                continue
+            comps = [c["mean"] for c in (completeness_of(r["out"]) for r in rs) if c]
+            rp = np.nanmean([(r.get("roots") or {}).get("root_precision_group", np.nan) for r in rs])
+            levels = list(rs[0]["means"]["level_same"])
+            same = [np.mean([r["means"]["level_same"][lv] for r in rs]) for lv in levels]
+            anyl = np.mean([np.mean(list(r["means"]["level_any"].values())) for r in rs])
+            counts = np.mean([r["exported_groups"] for r in rs], axis=0)
+            gt = np.mean([list(r["gt_groups"].values()) for r in rs], axis=0)
+            lines.append(
+                f"| {key[0]} ({key[1]}, {len(rs)} seeds) | {name} | {rp:.2f} | "
+                + (f"{np.mean(comps):.3f}" if comps else "-")
+                + " | "
+                + " / ".join(f"{v:.3f}" for v in same)
+                + f" | {anyl:.3f} | "
+                + " / ".join(f"{c:.1f}" for c in counts)
+                + " ("
+                + " / ".join(f"{g:.1f}" for g in gt)
+                + ") |"
+            )
+    return "\n".join(lines)
+
+
+def compare(args) -> int:
+    """``--compare NAME=JSON ...``: the runs of several invocations (other settings) side by side;
+    with --write, into BENCHMARKS.md's section ``--section``."""
+    from tools.benchmarks_md import machine_line
+
+    named, commands = [], []
+    for item in args.compare:
+        name, _, path = item.partition("=")
+        doc = json.loads(Path(path).read_text())
+        commands.append(f"`{doc.get('command') or path}` ({name}, {doc.get('date', '?')})")
+        res = {tuple(k.split("|")): v for k, v in doc.items() if "|" in k and isinstance(v, list)}
+        for rs in res.values():
+            for r in rs:
+                if "roots" not in r:
+                    r["roots"] = root_consistency(Path(r["scene"]), WorkDir(r["work"]).supervision_dir)
+        named.append((name, res))
+    md = "\n".join(
+        [
+            "## Quality chain: supervision settings side by side",
+            "",
+            f"On {machine_line()}; the runs of " + "; ".join(commands) + ".",
+            "",
+            compare_table(named),
+            "",
+        ]
+    )
+    print(md)
+    if args.write:
+        from tools.benchmarks_md import update_section
+
+        update_section(args.section, md)
+    return 0
+
+
 def markdown(results: dict, args, seconds: float, variants: dict | None = None) -> str:
     from tools.benchmarks_md import machine_line
 
@@ -270,6 +340,15 @@ def main() -> int:
     ap.add_argument(
         "--command", default=None, help="with --from-json: the command that made it (older JSONs lack it)"
     )
+    ap.add_argument(
+        "--compare",
+        nargs="+",
+        default=None,
+        metavar="NAME=JSON",
+        help="the runs of earlier invocations (other settings, same presets) side by side; with --write, "
+        "into BENCHMARKS.md's section --section",
+    )
+    ap.add_argument("--section", default="diagnose_compare", help="with --compare --write: the section")
     ap.add_argument("--eval", action="store_true", help="also evaluate every run (3D Completeness)")
     ap.add_argument(
         "--export-variants",
@@ -278,6 +357,8 @@ def main() -> int:
     )
     args = ap.parse_args()
     os.environ.setdefault("H2G_PROGRESS", "0")
+    if args.compare:
+        return compare(args)
     if args.from_json:
         return from_json(args)
     t0 = time.perf_counter()
