@@ -332,6 +332,8 @@ def test_straddling_masks_split_along_top_segments():
     assert sorted(map(bytes, np.packbits(pieces.reshape(len(pieces), -1), axis=1))) == sorted(
         map(bytes, np.packbits(want.reshape(4, -1), axis=1))
     )
+    uncovered = split_by_segments(ProposalSet.from_masks(masks), top, 2 / 60, uncovered_only=True).masks()
+    assert np.array_equal(uncovered, want[2:3])
     two = np.zeros((1, 6, 10), bool)
     two[0, :2, 8:] = two[0, 4:, 8:] = True  # two blobs in no segment: two pieces
     assert split_by_segments(ProposalSet.from_masks(two), top, 0.0).n_masks == 2

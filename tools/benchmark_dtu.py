@@ -123,8 +123,23 @@ def measure(out_dir: Path, masks: Path, levels: int) -> dict:
     return res
 
 
+def outline(tile: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """``tile`` (RGB) with a dark line wherever two pixels of ``labels`` (the label map, resized to
+    the tile by nearest neighbour) differ: two groups whose palette colours come close stay apart."""
+    import cv2
+
+    lab = cv2.resize(labels, (tile.shape[1], tile.shape[0]), interpolation=cv2.INTER_NEAREST)
+    edge = np.zeros(lab.shape, bool)
+    edge[:, 1:] |= lab[:, 1:] != lab[:, :-1]
+    edge[1:, :] |= lab[1:, :] != lab[:-1, :]
+    out = tile.copy()
+    out[edge] = (out[edge] * 0.25).astype(out.dtype)
+    return out
+
+
 def picture(out_dir: Path, path: Path, stems: list[str], levels: int, tile_width: int = 200) -> Path:
-    """Rows: views; columns: the photo, then the overlay of every level (coarse to fine)."""
+    """Rows: views; columns: the photo, then the overlay of every level (coarse to fine), the groups'
+    outlines drawn dark (:func:`outline`)."""
     import cv2
 
     from h2g_points.layout import OutDir, WorkDir
@@ -145,7 +160,11 @@ def picture(out_dir: Path, path: Path, stems: list[str], levels: int, tile_width
         for k in range(levels):
             f = out.render_overlay(stem, k)
             img = cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB) if f.exists() else np.zeros_like(photo)
-            tiles.append(cv2.resize(img, (tile_width, h), interpolation=cv2.INTER_AREA))
+            tile = cv2.resize(img, (tile_width, h), interpolation=cv2.INTER_AREA)
+            lab = out.render_label(stem, k)
+            if lab.exists():
+                tile = outline(tile, cv2.imread(str(lab), cv2.IMREAD_UNCHANGED))
+            tiles.append(tile)
         rows.append(
             np.concatenate([np.pad(t, ((2, 2), (2, 2), (0, 0)), constant_values=255) for t in tiles], 1)
         )

@@ -109,29 +109,35 @@ class SupervisionConfig:
     free cluster; pixels without a segment count as one); 0: keep all. Measured on the synthetic
     tabletop (seed 0; root precision / 2D tree ceiling at the group level): 0 0.77 / 0.82, 0.8 0.92 /
     0.76, 0.9 0.95 / 0.77, 0.95 0.95 / 0.78."""
-    geometry_straddle_split: bool = False
-    """What becomes of a straddling image proposal: False drops it; True replaces it by its connected
-    pieces inside each top-level 3D segment and inside the pixels no segment holds (pieces under
-    ``builtin_min_area`` dropped), so that a colour region spanning a textureless object and the
-    surface behind it still proposes the object's part the 3D segmentation left out."""
-    geometry_fill_holes: float = 0.0
+    geometry_straddled: Literal["drop", "split", "uncovered"] = "drop"
+    """What becomes of a straddling image proposal: 'drop' it; 'split' it into its connected pieces
+    inside each top-level 3D segment and inside the pixels no segment holds; 'uncovered': only the
+    latter pieces (the part of a colour region that the 3D segmentation left out: a textureless
+    wall, the plain side of an object). Pieces under ``builtin_min_area`` are dropped."""
+    geometry_fill_holes: float = 0.1
     """Fill the holes of the top-level 3D segments in every view: a pixel no top-level segment holds,
     inside a segment's outline (its mask closed with a disc of this fraction of the view's shorter
     side, holes filled) and reached from it without a depth jump or a normal crease, joins it (the
     plain, sparsely splatted middle of an object; h2g_points.supervision.geometry.fill_segment_holes);
-    0: off."""
+    0: off. Measured with ``geometry_dense`` (its numbers); alone, at ``geometry_dense`` 3: 3D
+    Completeness 0.712 / 0.728 (tabletop / cluttered) against 0.716 / 0.726 without."""
     geometry_descriptor_weight: float = 1.0
     """Weight of the geometric descriptor block (colour 1, texture and position 0.6)."""
     geometry_radii: list[float] = field(default_factory=lambda: [1.5, 2.0, 3.0])
     """3D clusters: two splats link when closer than this factor times the smaller of their own
     spacings (distance to the 4th nearest splat); one nested partition per factor, the largest also
     for the top level and the support tree."""
-    geometry_dense: float = 3.0
+    geometry_dense: float = 4.0
     """3D clusters: only splats whose own spacing is at most this many times the cloud's spacing are
     clustered (a textureless surface is a sparse scatter of splats that links everything); 0: all.
-    Measured (root precision at the group level, synthetic seed 0 / the best 3D segment's IoU with
-    DTU scan37's foreground masks): 3: tabletop 0.95, cluttered 0.97, DTU 0.88; 4: 0.96, 0.87, 0.88;
-    5: 0.96, 0.86, 0.85. The tumbler (white, before a white wall) holds together from 4 on."""
+    Measured on the supervision alone (root precision at the group level, synthetic seed 0 / the best
+    3D segment's IoU with DTU scan37's foreground masks): 3: tabletop 0.95, cluttered 0.97, DTU 0.88;
+    4: 0.96, 0.87, 0.88; 5: 0.96, 0.86, 0.85. The tumbler (white, before a white wall) holds together
+    from 4 on. Through to the exported groups, 4 with ``geometry_fill_holes`` 0.1 against 3 without
+    (docs/METHOD.md section 2, 3 seeds each): root precision 0.81 / 0.92 against 0.82 / 0.94
+    (tabletop / cluttered), 3D Completeness 0.719 / 0.765 against 0.716 / 0.726, the best exported
+    group of any level 0.650 / 0.685 against 0.627 / 0.682; on the tumbler the tumbler with its lid
+    becomes one group."""
     geometry_plane_tol: float = 1.0
     """Support planes: inlier distance in spacings."""
     geometry_plane_min_frac: float = 0.02

@@ -123,8 +123,8 @@ def _resize_cells(props: ProposalSet, shape: tuple[int, int]) -> ProposalSet:
 def add_geometry_proposals(props: ProposalSet, geometry, cfg) -> tuple[ProposalSet, dict]:
     """The geometric steps on a view's proposals (at the processing size), with
     ``geometry_proposals3d`` on: image proposals that straddle top-level 3D segments are dropped
-    ('builtin' source, ``geometry_straddle``) or, with ``geometry_straddle_split``, replaced by their
-    pieces inside each top-level segment; then the visible 3D segments are added (they take the
+    ('builtin' source, ``geometry_straddle``) or replaced by their pieces (``geometry_straddled``);
+    then the visible 3D segments are added (they take the
     dropped ones' place). Returns the set and counts."""
     from h2g_points.supervision.proposals3d import (
         segment_masks,
@@ -149,8 +149,13 @@ def add_geometry_proposals(props: ProposalSet, geometry, cfg) -> tuple[ProposalS
                 top = cv2.resize(top, (w, h), interpolation=cv2.INTER_NEAREST)
             drop = straddling(props, top, cfg.geometry_straddle)
             pieces = None
-            if drop.any() and cfg.geometry_straddle_split:
-                pieces = split_by_segments(props.subset(drop), top, cfg.builtin_min_area)
+            if drop.any() and cfg.geometry_straddled != "drop":
+                pieces = split_by_segments(
+                    props.subset(drop),
+                    top,
+                    cfg.builtin_min_area,
+                    uncovered_only=cfg.geometry_straddled == "uncovered",
+                )
                 info["straddling_pieces"] = pieces.n_masks
             if drop.any():
                 props = props.subset(~drop)

@@ -824,11 +824,11 @@ def segment_masks(geometry, shape: tuple[int, int], min_area: float, max_area: f
     return props.subset(keep)
 
 
-def split_by_segments(props, top: np.ndarray, min_area: float):
+def split_by_segments(props, top: np.ndarray, min_area: float, uncovered_only: bool = False):
     """The masks of ``props`` cut along the top-level map ``top`` (int [h, w]; -1: no segment, a
     region of its own): every 8-connected piece of a mask inside one segment, or inside the pixels
-    no segment holds, covering at least ``min_area`` of the image, as a
-    :class:`~h2g_points.supervision.leaves.ProposalSet` (identical pieces once)."""
+    no segment holds (only those with ``uncovered_only``), covering at least ``min_area`` of the
+    image, as a :class:`~h2g_points.supervision.leaves.ProposalSet` (identical pieces once)."""
     import cv2
 
     from h2g_points.supervision.leaves import ProposalSet
@@ -837,7 +837,7 @@ def split_by_segments(props, top: np.ndarray, min_area: float):
     least = max(1, int(np.ceil(min_area * h * w)))
     pieces, seen = [], set()
     for mask in props.masks():
-        for t in np.unique(top[mask]).tolist():
+        for t in [-1] if uncovered_only else np.unique(top[mask]).tolist():
             part = (mask & (top == t)).astype(np.uint8)
             if int(part.sum()) < least:
                 continue

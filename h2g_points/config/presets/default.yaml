@@ -40,11 +40,11 @@ supervision:
   geometry_depth_weight: 1.0
   geometry_crease_weight: 1.0
   geometry_straddle: 0.9
-  geometry_straddle_split: false
-  geometry_fill_holes: 0.0
+  geometry_straddled: drop
+  geometry_fill_holes: 0.1
   geometry_descriptor_weight: 1.0
   geometry_radii: [1.5, 2.0, 3.0]
-  geometry_dense: 3.0
+  geometry_dense: 4.0
   geometry_plane_tol: 1.0
   geometry_plane_min_frac: 0.02
   geometry_inner_min_frac: 0.15
