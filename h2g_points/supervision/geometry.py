@@ -268,16 +268,17 @@ def fill_segment_holes(
     base = int(room.max()) + 1 if room.size else 0
     comp = np.where(room >= 0, room, np.where(inner >= 0, inner + base, -1)).reshape(h, w)
     held = (segs[tops] >= 0).any(axis=0).reshape(h, w)
-    if held.all() or not held.any():
+    if held.all() or not held.any() or h * w > 1 << 24:
         return geom
     crease = 1.0 - np.cos(np.radians(crease_deg))
     passable = geom.valid & (depth_jumps(geom) < jump) & (normal_creases(geom) < crease)
     r = max(1, int(round(close * min(h, w) / 2)))
     disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
     cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
-    uniq, key = np.unique(segs.T, axis=0, return_inverse=True)  # one key per label tuple
-    key = key.reshape(h, w).astype(np.float32) + 1
-    lab = np.zeros((h, w), np.float32)  # the key a free pixel takes (0: none)
+    # what grows is the index (+1) of a source pixel, whose labels a reached pixel copies; exact in
+    # float32 (cv2.dilate's type) up to 2^24 pixels
+    key = (np.arange(h * w, dtype=np.float64) + 1).reshape(h, w).astype(np.float32)
+    lab = np.zeros((h, w), np.float32)  # the source a free pixel takes (0: none)
     taken = held.copy()
     for t in np.unique(comp[comp >= 0]).tolist():
         mask = comp == t
@@ -287,7 +288,10 @@ def fill_segment_holes(
         free = outline & ~taken & passable
         if not free.any():
             continue
-        cur = np.where(mask, key, 0).astype(np.float32)
+        ys, xs = np.nonzero(outline)  # the outline holds the mask: grow inside its box only
+        box = (slice(ys.min(), ys.max() + 1), slice(xs.min(), xs.max() + 1))
+        free, m = free[box], mask[box]
+        cur = np.where(m, key[box], 0).astype(np.float32)
         for _ in range(h + w):
             grown = cv2.dilate(cur, cross)
             take = free & (grown > 0) & (cur == 0)
@@ -295,14 +299,14 @@ def fill_segment_holes(
                 break
             cur[take] = grown[take]
             free &= ~take
-        got = (cur > 0) & ~mask & ~taken
-        lab[got] = cur[got]
-        taken |= got
+        got = (cur > 0) & ~m & ~taken[box]
+        lab[box][got] = cur[got]
+        taken[box] |= got
     got = (lab > 0).ravel()
     if not got.any():
         return geom
     out = segs.copy()
-    out[:, got] = uniq[lab.ravel()[got].astype(np.int64) - 1].T
+    out[:, got] = segs[:, lab.ravel()[got].astype(np.int64) - 1]
     return replace(geom, segments=out.reshape(P, h, w))
 
 
