@@ -12,7 +12,8 @@ from h2g_points.errors import InputError
 def test_defaults_are_the_papers_values():
     cfg = load_config(PRESET_DIR / "default.yaml")
     g, loss = cfg.grouping, cfg.loss
-    assert g.feature_dim == 256 and g.rays_per_iter == 8192 and g.iterations == 20000
+    assert g.feature_dim == 256 and g.rays_per_iter == 8192
+    assert g.iterations == 6000  # the paper's 20000: a departure measured in docs/METHOD.md section 3
     assert (g.lr, g.lr_final, g.warmup, g.weight_decay, g.grad_clip) == (1e-3, 1e-4, 1000, 1e-6, 1.0)
     assert loss.hierarchy_weight == 0.5 and loss.compact_weight == 1.0 and loss.root_weight == 2.0
     assert loss.lca_weight == 0.05 and loss.tau_lca == 0.5 and loss.tau_leaf == 0.22 and loss.tau_root == 0.20

@@ -109,11 +109,14 @@ class SupervisionConfig:
     free cluster; pixels without a segment count as one); 0: keep all. Measured on the synthetic
     tabletop (seed 0; root precision / 2D tree ceiling at the group level): 0 0.77 / 0.82, 0.8 0.92 /
     0.76, 0.9 0.95 / 0.77, 0.95 0.95 / 0.78."""
-    geometry_straddled: Literal["drop", "split", "uncovered"] = "drop"
+    geometry_straddled: Literal["drop", "split", "uncovered"] = "uncovered"
     """What becomes of a straddling image proposal: 'drop' it; 'split' it into its connected pieces
     inside each top-level 3D segment and inside the pixels no segment holds; 'uncovered': only the
     latter pieces (the part of a colour region that the 3D segmentation left out: a textureless
-    wall, the plain side of an object). Pieces under ``builtin_min_area`` are dropped."""
+    wall, the plain side of an object). Pieces under ``builtin_min_area`` are dropped. Measured
+    (docs/METHOD.md section 2): on DTU scan37 'drop' lowered the coarse foreground group to 0.83 IoU
+    ('uncovered' 0.90) because the white table, with no proposal of its own, went with the bricks;
+    'split' doubles the groups per level on the synthetic scenes."""
     geometry_fill_holes: float = 0.1
     """Fill the holes of the top-level 3D segments in every view: a pixel no top-level segment holds,
     inside a segment's outline (its mask closed with a disc of this fraction of the view's shorter
@@ -133,11 +136,12 @@ class SupervisionConfig:
     Measured on the supervision alone (root precision at the group level, synthetic seed 0 / the best
     3D segment's IoU with DTU scan37's foreground masks): 3: tabletop 0.95, cluttered 0.97, DTU 0.88;
     4: 0.96, 0.87, 0.88; 5: 0.96, 0.86, 0.85. The tumbler (white, before a white wall) holds together
-    from 4 on. Through to the exported groups, 4 with ``geometry_fill_holes`` 0.1 against 3 without
-    (docs/METHOD.md section 2, 3 seeds each): root precision 0.81 / 0.92 against 0.82 / 0.94
-    (tabletop / cluttered), 3D Completeness 0.719 / 0.765 against 0.716 / 0.726, the best exported
-    group of any level 0.650 / 0.685 against 0.627 / 0.682; on the tumbler the tumbler with its lid
-    becomes one group."""
+    from 4 on. Through to the exported groups, 4 with ``geometry_fill_holes`` 0.1 and
+    ``geometry_straddled: uncovered`` against 3 without them (docs/METHOD.md section 2, 3 seeds
+    each): root precision 0.81 / 0.92 against 0.82 / 0.94 (tabletop / cluttered), 3D Completeness
+    0.725 / 0.749 against 0.716 / 0.726, the best exported group of any level 0.631 / 0.686 against
+    0.627 / 0.682, more groups per level on the tabletop; the tumbler with its lid becomes one group,
+    DTU's coarse foreground group goes from 0.930 to 0.901 IoU."""
     geometry_plane_tol: float = 1.0
     """Support planes: inlier distance in spacings."""
     geometry_plane_min_frac: float = 0.02

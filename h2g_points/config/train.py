@@ -85,7 +85,13 @@ class GroupingConfig:
     feature_dim: int = 256
     curvature: float = 1.0
     """Curvature c of the Lorentz model (not given by the paper; MERU learns c near 0.1..1; 1.0 here)."""
-    iterations: int = 20000
+    iterations: int = 6000
+    """Grouping iterations (the paper: 20000 of 8192 rays, for a hash grid). The per-splat table
+    converges sooner: on the tumbler the training loss is flat from ~3000 on, and 6000 against 20000
+    gave the same exported groups (synthetic seed 0, builtin: Completeness 0.631 / 0.789 against
+    0.629 / 0.785, best group of any level 0.613 / 0.719 against 0.612 / 0.717, tabletop /
+    cluttered; docs/METHOD.md section 3) in 30% of the time. ``--set grouping.iterations=20000``
+    is the paper's."""
     rays_per_iter: int = 8192
     lr: float = 1e-3
     lr_final: float = 1e-4

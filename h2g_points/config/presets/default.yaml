@@ -40,7 +40,7 @@ supervision:
   geometry_depth_weight: 1.0
   geometry_crease_weight: 1.0
   geometry_straddle: 0.9
-  geometry_straddled: drop
+  geometry_straddled: uncovered
   geometry_fill_holes: 0.1
   geometry_descriptor_weight: 1.0
   geometry_radii: [1.5, 2.0, 3.0]
@@ -62,7 +62,7 @@ colour: {iterations: 3000, image_scale: 0.5, ssim_weight: 0.2, lr_means: 0.00016
   lr_opacities: 0.05, lr_colors: 0.0025, densify: true, densify_from: 300, densify_until: 2000, densify_every: 100,
   densify_grad_threshold: 0.001, densify_max_growth: 0.25, prune_opacity: 0.005, max_splats: 300000, checkpoint_every: 1000,
   eval_every: 0}
-grouping: {feature_dim: 256, curvature: 1.0, iterations: 20000, rays_per_iter: 8192, lr: 0.001, lr_final: 0.0001,
+grouping: {feature_dim: 256, curvature: 1.0, iterations: 6000, rays_per_iter: 8192, lr: 0.001, lr_final: 0.0001,
   splat_lr_scale: 10.0, warmup: 1000, weight_decay: 1.0e-06, grad_clip: 1.0, top_k: 8, min_alpha: 0.5,
   field: lifted, contributors: mean, head: linear, splat_dim: 32, pool_per_view: 65536, init_std: 0.01,
   variant: hyperbolic, euclidean_temperature: 0.1, checkpoint_every: 2000}
