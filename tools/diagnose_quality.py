@@ -162,6 +162,15 @@ def variants_table(default: list[dict], variants: dict[str, list[dict]]) -> str:
     return "\n".join(lines)
 
 
+def _quality_cells(rs: list[dict], comps: list[float]) -> str:
+    """'Completeness | same level per GT level | any level' cells of a table row (means over runs)."""
+    levels = list(rs[0]["means"]["level_same"])
+    same = [np.mean([r["means"]["level_same"][lv] for r in rs]) for lv in levels]
+    anyl = np.mean([np.mean(list(r["means"]["level_any"].values())) for r in rs])
+    comp = f"{np.mean(comps):.3f}" if comps else "-"
+    return f"{comp} | " + " / ".join(f"{v:.3f}" for v in same) + f" | {anyl:.3f}"
+
+
 def proposals_table(results: dict) -> str:
     """Markdown: every preset's proposal sources side by side (means over seeds): the supervision's
     root precision (docs of tools.benchmark_quality.root_consistency), 3D Completeness (view-wise
@@ -177,16 +186,7 @@ def proposals_table(results: dict) -> str:
         rp = [
             np.nanmean([x.get(f"root_precision_{lv}", np.nan) for x in roots]) for lv in ("group", "object")
         ]
-        levels = list(rs[0]["means"]["level_same"])
-        same = [np.mean([r["means"]["level_same"][lv] for r in rs]) for lv in levels]
-        anyl = np.mean([np.mean(list(r["means"]["level_any"].values())) for r in rs])
-        lines.append(
-            f"| {preset} | {prop} | {rp[0]:.2f} / {rp[1]:.2f} | "
-            + (f"{np.mean(comps):.3f}" if comps else "-")
-            + " | "
-            + " / ".join(f"{v:.3f}" for v in same)
-            + f" | {anyl:.3f} |"
-        )
+        lines.append(f"| {preset} | {prop} | {rp[0]:.2f} / {rp[1]:.2f} | {_quality_cells(rs, comps)} |")
     return "\n".join(lines)
 
 
@@ -207,17 +207,10 @@ def compare_table(named: list[tuple[str, dict]]) -> str:
                 continue
             comps = [c["mean"] for c in (completeness_of(r["out"]) for r in rs) if c]
             rp = np.nanmean([(r.get("roots") or {}).get("root_precision_group", np.nan) for r in rs])
-            levels = list(rs[0]["means"]["level_same"])
-            same = [np.mean([r["means"]["level_same"][lv] for r in rs]) for lv in levels]
-            anyl = np.mean([np.mean(list(r["means"]["level_any"].values())) for r in rs])
             counts = np.mean([r["exported_groups"] for r in rs], axis=0)
             gt = np.mean([list(r["gt_groups"].values()) for r in rs], axis=0)
             lines.append(
-                f"| {key[0]} ({key[1]}, {len(rs)} seeds) | {name} | {rp:.2f} | "
-                + (f"{np.mean(comps):.3f}" if comps else "-")
-                + " | "
-                + " / ".join(f"{v:.3f}" for v in same)
-                + f" | {anyl:.3f} | "
+                f"| {key[0]} ({key[1]}, {len(rs)} seeds) | {name} | {rp:.2f} | {_quality_cells(rs, comps)} | "
                 + " / ".join(f"{c:.1f}" for c in counts)
                 + " ("
                 + " / ".join(f"{g:.1f}" for g in gt)
