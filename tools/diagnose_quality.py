@@ -219,6 +219,15 @@ def compare_table(named: list[tuple[str, dict]]) -> str:
     return "\n".join(lines)
 
 
+def _with_roots(results: dict) -> dict:
+    """``results`` with root precision computed for the runs of older JSONs that lack it."""
+    for rs in results.values():
+        for r in rs:
+            if "roots" not in r:
+                r["roots"] = root_consistency(Path(r["scene"]), WorkDir(r["work"]).supervision_dir)
+    return results
+
+
 def compare(args) -> int:
     """``--compare NAME=JSON ...``: the runs of several invocations (other settings) side by side;
     with --write, into BENCHMARKS.md's section ``--section``."""
@@ -230,11 +239,7 @@ def compare(args) -> int:
         doc = json.loads(Path(path).read_text())
         commands.append(f"`{doc.get('command') or path}` ({name}, {doc.get('date', '?')})")
         res = {tuple(k.split("|")): v for k, v in doc.items() if "|" in k and isinstance(v, list)}
-        for rs in res.values():
-            for r in rs:
-                if "roots" not in r:
-                    r["roots"] = root_consistency(Path(r["scene"]), WorkDir(r["work"]).supervision_dir)
-        named.append((name, res))
+        named.append((name, _with_roots(res)))
     md = "\n".join(
         [
             "## Quality chain: supervision settings side by side",
@@ -412,10 +417,7 @@ def from_json(args) -> int:
             {tuple(k.split("|")): v for k, v in (doc.get("export_variants") or {}).items() if kept(k)}
         )
     args.command = args.command or " ; ".join(commands)
-    for rs in results.values():
-        for r in rs:
-            if "roots" not in r:
-                r["roots"] = root_consistency(Path(r["scene"]), WorkDir(r["work"]).supervision_dir)
+    _with_roots(results)
     md = markdown(
         {k: v for k, v in results.items() if k[0] != "run"}, args, doc.get("seconds", 0.0), variants
     )

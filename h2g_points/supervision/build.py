@@ -148,19 +148,19 @@ def add_geometry_proposals(props: ProposalSet, geometry, cfg) -> tuple[ProposalS
             if top.shape != (h, w):
                 top = cv2.resize(top, (w, h), interpolation=cv2.INTER_NEAREST)
             drop = straddling(props, top, cfg.geometry_straddle)
-            pieces = None
-            if drop.any() and cfg.geometry_straddled != "drop":
-                pieces = split_by_segments(
-                    props.subset(drop),
-                    top,
-                    cfg.builtin_min_area,
-                    uncovered_only=cfg.geometry_straddled == "uncovered",
-                )
-                info["straddling_pieces"] = pieces.n_masks
             if drop.any():
-                props = props.subset(~drop)
-                if pieces is not None and pieces.n_masks:
-                    props = props.concat(pieces) if props.n_masks else pieces
+                kept = props.subset(~drop)
+                if cfg.geometry_straddled != "drop":
+                    pieces = split_by_segments(
+                        props.subset(drop),
+                        top,
+                        cfg.builtin_min_area,
+                        uncovered_only=cfg.geometry_straddled == "uncovered",
+                    )
+                    info["straddling_pieces"] = pieces.n_masks
+                    if pieces.n_masks:
+                        kept = kept.concat(pieces) if kept.n_masks else pieces
+                props = kept
             info["straddling_dropped"] = int(drop.sum())
     if cfg.geometry_proposals3d:
         extra = segment_masks(geometry, (h, w), cfg.builtin_min_area, cfg.builtin_max_area)

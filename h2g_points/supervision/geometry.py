@@ -255,18 +255,16 @@ def fill_segment_holes(
     out joins the object around it; a surface beside the object does not."""
     from scipy.ndimage import binary_fill_holes
 
+    from h2g_points.supervision.proposals3d import top_level_map
+
     P = geom.segments.shape[0]
     names = list(geom.partitions)
     tops = [names.index(n) for n in top_level if n in names]
-    if not P or not tops or close <= 0:
+    comp = top_level_map(geom) if P and close > 0 else None  # 'room', then 'scene' (or 'top')
+    if comp is None:
         return geom
     h, w = geom.shape
     segs = geom.segments.reshape(P, -1)
-    room = segs[names.index("room")] if "room" in names else np.full(h * w, -1)
-    inner = [i for i in tops if names[i] != "room"]
-    inner = segs[inner[-1]] if inner else np.full(h * w, -1)  # 'scene' when there, else 'top'
-    base = int(room.max()) + 1 if room.size else 0
-    comp = np.where(room >= 0, room, np.where(inner >= 0, inner + base, -1)).reshape(h, w)
     held = (segs[tops] >= 0).any(axis=0).reshape(h, w)
     if held.all() or not held.any() or h * w > 1 << 24:
         return geom

@@ -780,9 +780,10 @@ def support_tree(
 
 def top_level_map(geometry) -> np.ndarray | None:
     """int32 [h, w]: the top-level 3D segment of every pixel (a surface bounding the scene, or a
-    segment of the partition 'top'; -1: none), or None when the view has no segments."""
+    segment of the partition 'scene', or 'top' without it; -1: none), or None when the view has no
+    such partitions."""
     names = list(geometry.partitions)
-    if "room" not in names or "top" not in names:
+    if "room" not in names or not {"top", "scene"} & set(names):
         return None
     room = geometry.segments[names.index("room")].astype(np.int64)
     top = geometry.segments[names.index("scene" if "scene" in names else "top")].astype(np.int64)
