@@ -5,6 +5,16 @@ default settings and ``h2g-points demo`` / ``demo --quick``; the goals are issue
     python -m tools.bench_pipeline                              # all three, writes the "pipeline" section
     python -m tools.bench_pipeline --jobs quick --no-write
     python -m tools.bench_pipeline --jobs tumbler --set num_threads=1
+    python -m tools.bench_pipeline --jobs phone                 # writes the "pipeline_phone" section
+
+``phone`` is issue 18's large-photo case: 56 photos of phone size (1920x1440 pixels, as many as
+1440x1920) run end to end in <= 10 minutes. No such scene ships, so the job makes one from the
+tumbler (real photos with a COLMAP model): 56 of its 77 photos, evenly spaced in name order, scaled
+up 2.4x (bicubic; JPEG quality 95) with the cameras and the 2D observations scaled alike, written
+under ``--root`` once (``phone_scene``) and run with ``scene.skip_missing: true`` so that the 21
+left-out photos of the model are skipped. The scaled photos hold no more detail than the originals;
+what the job measures is what the pixel count costs (decoding, the working resolution, the
+per-pixel stages and the renders at the photos' own size).
 
 Each job runs in its own process from an empty folder under ``--root`` (default
 /tmp/h2g_bench_pipeline); the per-stage seconds are read from what the job writes
@@ -29,7 +39,8 @@ from tools.benchmarks_md import machine_line, update_section
 
 REPO = Path(__file__).resolve().parent.parent
 TUMBLER = REPO.parent / "shared" / "data" / "tumbler"
-GOALS = {"tumbler": 5 * 60, "demo": 2 * 60, "quick": 40}  # issue 18 (before: 15 min, 10 min, 2 min)
+GOALS = {"tumbler": 5 * 60, "demo": 2 * 60, "quick": 40, "phone": 10 * 60}  # issue 18
+PHONE = {"photos": 56, "scale": 2.4}  # 800x600 -> 1920x1440
 
 
 def _cli() -> list[str]:
@@ -44,6 +55,40 @@ def _demo_timings(report: Path) -> dict:
     return out
 
 
+def make_phone_scene(root: Path) -> Path:
+    """The ``phone`` job's scene under ``root`` (made once; a half-made one is made again)."""
+    import cv2
+    import pycolmap
+
+    scene = root / "phone_scene"
+    if (scene / "done").exists():
+        return scene
+    if scene.exists():
+        shutil.rmtree(scene)
+    tmp = root / "phone_scene.partial"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    (tmp / "images").mkdir(parents=True)
+    rec = pycolmap.Reconstruction(str(TUMBLER / "sparse" / "0"))
+    f = PHONE["scale"]
+    for cam in rec.cameras.values():
+        cam.rescale(round(cam.width * f), round(cam.height * f))
+    for img in rec.images.values():
+        for p in img.points2D:
+            p.xy = p.xy * f
+    names = sorted((img.name for img in rec.images.values()), key=lambda n: (len(n), n))
+    keep = [names[round(i * (len(names) - 1) / (PHONE["photos"] - 1))] for i in range(PHONE["photos"])]
+    for name in keep:
+        im = cv2.imread(str(TUMBLER / "images" / name), cv2.IMREAD_COLOR)
+        big = cv2.resize(im, None, fx=f, fy=f, interpolation=cv2.INTER_CUBIC)
+        cv2.imwrite(str(tmp / "images" / name), big, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    (tmp / "sparse" / "0").mkdir(parents=True)
+    rec.write(str(tmp / "sparse" / "0"))
+    (tmp / "done").write_text(f"{len(keep)} photos of {TUMBLER}, scaled {f}x\n")
+    tmp.rename(scene)
+    return scene
+
+
 def run_job(name: str, root: Path, overrides: list[str]) -> dict:
     out = root / name
     if out.exists():
@@ -51,6 +96,9 @@ def run_job(name: str, root: Path, overrides: list[str]) -> dict:
     sets = [a for o in overrides for a in ("--set", o)]
     if name == "tumbler":
         cmd = [*_cli(), "run", str(TUMBLER), "--out", str(out), *sets]
+    elif name == "phone":
+        scene = make_phone_scene(root)
+        cmd = [*_cli(), "run", str(scene), "--out", str(out), "--set", "scene.skip_missing=true", *sets]
     elif name == "demo":
         cmd = [*_cli(), "demo", "--out", str(out), *sets]
     else:
@@ -75,15 +123,49 @@ def run_job(name: str, root: Path, overrides: list[str]) -> dict:
         "load_before": [round(v, 2) for v in load0],
         "load_after": [round(v, 2) for v in os.getloadavg()],
     }
-    if name == "tumbler":
+    if name in ("tumbler", "phone"):
         meta = json.loads((out / "work" / "meta.json").read_text())
         row["stages_s"] = {k.removesuffix("_s"): round(v, 1) for k, v in meta["timings"].items()}
         row["splats"] = json.loads((out / "export" / "hierarchy.json").read_text())["num_splats"]
+        row["resolution_line"] = next(
+            (ln.strip() for ln in log.read_text().splitlines() if "scene.work_side" in ln), None
+        )
     else:
         row["stages_s"] = _demo_timings(out / "report.md")
         m = json.loads((out / "metrics.json").read_text())
         row["completeness_view_wise"] = round(m["completeness"]["view_wise_mean"], 3)
     return row
+
+
+def _markdown(title: str, cmd: str, rows: list[dict]) -> str:
+    md = [
+        title,
+        "",
+        f"`{cmd.strip()}` on {machine_line()}, {time.strftime('%Y-%m-%d %H:%M')}.",
+        "Each job from an empty folder in its own process; wall seconds, the goal, per-stage seconds as "
+        "the job records them, peak resident memory, 1-minute load average before and after "
+        "(the machine is shared: a load above 2 means other work ran at the same time).",
+        "",
+        "| job | wall s | goal s | stages (s) | peak RSS MB (main process) | load before / after |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        stages = ", ".join(f"{k} {v}" for k, v in r["stages_s"].items())
+        md.append(
+            f"| {r['job']} | {r['wall_s']} | {r['goal_s']} | {stages} | {r['peak_rss_mb']} | "
+            f"{r['load_before'][0]} / {r['load_after'][0]} |"
+        )
+    md.append("")
+    for r in rows:
+        extra = (
+            f"{r['splats']} splats"
+            if "splats" in r
+            else f"3D Completeness (view-wise mean) {r['completeness_view_wise']}"
+        )
+        if r.get("resolution_line"):
+            extra += f"; it logged: `{r['resolution_line']}`"
+        md.append(f"- {r['job']}: `{r['command']}`; {extra}.")
+    return "\n".join(md)
 
 
 def main() -> int:
@@ -102,32 +184,14 @@ def main() -> int:
     print(json.dumps({"rows": rows}, indent=1))
     if not args.no_write:
         cmd = "python -m tools.bench_pipeline " + " ".join(sys.argv[1:])
-        md = [
-            "## End to end: `run` on the tumbler scene, `demo`, `demo --quick`",
-            "",
-            f"`{cmd.strip()}` on {machine_line()}, {time.strftime('%Y-%m-%d %H:%M')}.",
-            "Each job from an empty folder in its own process; wall seconds, the goal, per-stage seconds as "
-            "the job records them, peak resident memory, 1-minute load average before and after "
-            "(the machine is shared: a load above 2 means other work ran at the same time).",
-            "",
-            "| job | wall s | goal s | stages (s) | peak RSS MB (main process) | load before / after |",
-            "|---|---|---|---|---|---|",
-        ]
-        for r in rows:
-            stages = ", ".join(f"{k} {v}" for k, v in r["stages_s"].items())
-            md.append(
-                f"| {r['job']} | {r['wall_s']} | {r['goal_s']} | {stages} | {r['peak_rss_mb']} | "
-                f"{r['load_before'][0]} / {r['load_after'][0]} |"
-            )
-        md.append("")
-        for r in rows:
-            extra = (
-                f"{r['splats']} splats"
-                if "splats" in r
-                else f"3D Completeness (view-wise mean) {r['completeness_view_wise']}"
-            )
-            md.append(f"- {r['job']}: `{r['command']}`; {extra}.")
-        update_section("pipeline", "\n".join(md))
+        phone = [r for r in rows if r["job"] == "phone"]
+        others = [r for r in rows if r["job"] != "phone"]
+        if others:
+            title = "## End to end: `run` on the tumbler scene, `demo`, `demo --quick`"
+            update_section("pipeline", _markdown(title, cmd, others))
+        if phone:
+            title = "## End to end: 56 photos of 1920x1440 (the tumbler's, scaled up 2.4x)"
+            update_section("pipeline_phone", _markdown(title, cmd, phone))
     return 0
 
 
