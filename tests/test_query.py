@@ -128,6 +128,37 @@ def test_vote_labels_matches_brute_force():
     np.testing.assert_array_equal(got, _vote_reference(ids, weights, labels))
 
 
+def test_vote_labels_core_matches_numpy():
+    """The compiled vote against the numpy specification: integer weights (exact ties, broken by
+    the earlier contributor), continuous float32 and float64 weights, int32 and int64 ids, more
+    contributors than the numpy fast path's "first label holds half" shortcut covers."""
+    from h2g_points.export import pixel_labels
+
+    if pixel_labels._core() is None:
+        pytest.skip("h2g_points.export._export_core is not built")
+    rng = np.random.default_rng(11)
+    coarse = rng.integers(-1, 4, size=300)
+    mid = np.where(coarse >= 0, coarse * 10 + rng.integers(0, 3, size=300), -1)
+    fine = np.where(mid >= 0, mid * 10 + rng.integers(-1, 4, size=300), -1)
+    labels = np.stack([coarse, mid, np.where(fine >= mid * 10, fine, -1)], 1).astype(np.int32)
+    for k, weights in (
+        (6, rng.integers(0, 6, size=(4000, 6)).astype(float)),
+        (8, rng.random((4000, 8)).astype(np.float32)),
+        (16, rng.random((4000, 16))),
+    ):
+        ids = rng.integers(-1, 300, size=(4000, k))
+        for dt in (np.int64, np.int32):
+            fast = pixel_labels.vote_labels(ids.astype(dt), weights, labels)
+            ref = pixel_labels.vote_labels(ids.astype(dt), weights, labels, method="numpy")
+            np.testing.assert_array_equal(fast, ref)
+    np.testing.assert_array_equal(
+        pixel_labels.vote_labels(ids[:500, :6], weights[:500, :6], labels),
+        _vote_reference(ids[:500, :6], weights[:500, :6], labels),
+    )
+    with pytest.raises(ValueError, match="past the last splat"):
+        pixel_labels.vote_labels(np.array([[300]]), np.array([[1.0]]), labels)
+
+
 def test_pixel_query_matches_render_and_field(exported):
     root, _, ex = exported
     view = camera()

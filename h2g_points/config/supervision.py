@@ -142,6 +142,12 @@ class SupervisionConfig:
     0.725 / 0.749 against 0.716 / 0.726, the best exported group of any level 0.631 / 0.686 against
     0.627 / 0.682, more groups per level on the tabletop; the tumbler with its lid becomes one group,
     DTU's coarse foreground group goes from 0.930 to 0.901 IoU."""
+    geometry_border_reach: float = 2.0
+    """3D clusters: a sparse splat (one that ``geometry_dense`` leaves out) off every surface joins
+    the segments of its nearest densely sampled splat when that splat lies within this many of the
+    dense splat's spacings, as DBSCAN's border points join a cluster without linking two; segments
+    standing on a surface that bounds the scene take none (the sparse splats around them are the
+    room's). 0: none join."""
     geometry_plane_tol: float = 1.0
     """Support planes: inlier distance in spacings."""
     geometry_plane_min_frac: float = 0.02
@@ -221,6 +227,8 @@ class SupervisionConfig:
                 raise bad(key, "a number in [0, 1]", getattr(self, key))
         if not self.geometry_radii or any(not r > 0 for r in self.geometry_radii):
             raise bad("geometry_radii", "a non-empty list of positive numbers", self.geometry_radii)
+        if not self.geometry_border_reach >= 0:
+            raise bad("geometry_border_reach", "a number >= 0", self.geometry_border_reach)
         if self.geometry_dense < 0:
             raise bad("geometry_dense", "a number >= 0", self.geometry_dense)
         if self.geometry_max_planes < 0:

@@ -6,31 +6,76 @@ contributors (``export.render_top_k``); at level k + 1 the same among the contri
 group chosen at level k, so a pixel's labels are nested across levels as the splats' are. Pixels
 whose rendered alpha is below ``export.render_min_alpha`` (or whose contributors are all
 unassigned) get no label.
+
+The vote runs in the compiled ``h2g_points.export._export_core`` (``csrc/vote.cpp``, one pass over the
+pixels on every core) when it is built; the numpy code below is the fallback and the specification
+(tests compare both; ``H2G_EXPORT_CORE=0`` forces numpy). Both sum the weights in double precision,
+in contributor order in the core: they can differ only where two labels' sums agree to rounding.
 """
 
 from __future__ import annotations
+
+import os
 
 import numpy as np
 import torch
 
 from h2g_points.errors import InputError
 
+_CORE: object | None = None
+_TRIED = False
 
-def vote_labels(ids: np.ndarray, weights: np.ndarray, labels: np.ndarray, chunk: int = 65536) -> np.ndarray:
+
+def _core():
+    """The compiled vote (None when not built, or with ``H2G_EXPORT_CORE=0``)."""
+    global _CORE, _TRIED
+    if os.environ.get("H2G_EXPORT_CORE", "1") == "0":
+        return None
+    if not _TRIED:
+        _TRIED = True
+        try:
+            from h2g_points.export import _export_core
+        except ImportError:
+            _export_core = None
+        _CORE = _export_core
+    return _CORE
+
+
+def vote_labels(
+    ids: np.ndarray, weights: np.ndarray, labels: np.ndarray, chunk: int = 65536, method: str = "auto"
+) -> np.ndarray:
     """Per pixel, coarse to fine: the label with the largest summed weight among the top-K contributors.
 
     ids int [..., K] (-1 padding), weights float [..., K], labels int [N, L] (-1 unassigned)
     -> int32 [..., L], -1 where no contributor has a label. At level k + 1 only the contributors
     inside the group chosen at level k vote, so the labels of a pixel are nested like the splats'.
+    Ties go to the label of the earlier contributor. ``method``: ``"auto"`` (the compiled core when
+    built), ``"numpy"``.
     """
+    if method not in ("auto", "numpy"):
+        raise InputError(f"vote_labels: method expected 'auto' or 'numpy', got {method!r}")
     ids = np.asarray(ids)
-    weights = np.asarray(weights, np.float64)
+    weights = np.asarray(weights)
+    if not np.issubdtype(weights.dtype, np.floating) or weights.dtype not in (np.float32, np.float64):
+        weights = weights.astype(np.float64)
     labels = np.asarray(labels)
     if ids.shape != weights.shape:
         raise InputError(
             f"ids and weights must have one shape, got {list(ids.shape)} and {list(weights.shape)}"
         )
     lead, k = ids.shape[:-1], ids.shape[-1]
+    core = _core() if method == "auto" else None
+    if core is not None and ids.size:
+        i_t = "i32" if ids.dtype == np.int32 else "i64"
+        w_t = "f32" if weights.dtype == np.float32 else "f64"
+        fn = getattr(core, f"vote_{i_t}_{w_t}_i32")
+        out = fn(
+            np.ascontiguousarray(ids.reshape(-1, k), np.int32 if i_t == "i32" else np.int64),
+            np.ascontiguousarray(weights.reshape(-1, k)),
+            np.ascontiguousarray(labels, np.int32),
+        )
+        return out.reshape(*lead, labels.shape[1])
+    weights = weights.astype(np.float64)
     ids2 = ids.reshape(-1, k)
     w2 = weights.reshape(-1, k)
     n_levels = labels.shape[1]

@@ -31,14 +31,23 @@ __all__ = [
 
 
 def overlay(image: np.ndarray, label_map: np.ndarray, opacity: float) -> np.ndarray:
-    """The photo (uint8 [H, W, 3]) with group colours blended in where the label map is > 0."""
+    """The photo (uint8 [H, W, 3]) with group colours blended in where the label map is > 0
+    (``cv2.addWeighted``: the blend rounded to the nearest integer)."""
+    import cv2
+
     from h2g_points.utils.palette import group_colors
 
-    img = np.asarray(image, np.float64)
-    lab = np.asarray(label_map).astype(np.int64) - 1
-    col = group_colors(lab).astype(np.float64)
-    mix = np.where((lab >= 0)[..., None], (1 - opacity) * img + opacity * col, img)
-    return np.clip(np.round(mix), 0, 255).astype(np.uint8)
+    img = np.asarray(image)
+    if img.dtype != np.uint8:
+        img = np.clip(np.round(img), 0, 255).astype(np.uint8)
+    lab = np.asarray(label_map).astype(np.int64)
+    held = lab > 0
+    if not held.any():
+        return img.copy()
+    lut = np.zeros((int(lab.max()) + 1, 3), np.uint8)  # label map value (id + 1) -> colour
+    lut[1:] = group_colors(np.arange(lut.shape[0] - 1))
+    mix = cv2.addWeighted(img, 1.0 - opacity, lut[lab], opacity, 0.0)
+    return np.where(held[..., None], mix, img)
 
 
 def select_views(scene, which: str) -> list:

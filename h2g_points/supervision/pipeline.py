@@ -57,6 +57,7 @@ _GEOMETRY_3D_KEYS = (
     "geometry_inner_min_frac",
     "geometry_max_planes",
     "geometry_dense",
+    "geometry_border_reach",
 )
 
 

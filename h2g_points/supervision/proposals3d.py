@@ -38,7 +38,7 @@ the view's proposals (:func:`segment_masks`). scipy only (KD-trees, sparse graph
 6. **Scene groups.** Top-level segments that touch no bounding surface and link to each other are
    joined (partition ``scene``: two bricks with tools across them, on a white table the splats do
    not hold); segments standing on the floor stay apart (a chair beside a table). The sparse splats
-   of those free segments join them as border points (BORDER_REACH).
+   of those free segments join them as border points (``geometry_border_reach``).
 7. **Objects**: the clusters inside each top-level segment at every factor (``object_f<factor>``).
 
 The top-level map of a view (:func:`top_level_map`: ``room`` then ``scene``/``top``) is what
@@ -63,8 +63,6 @@ BOUNDING_FRAC = 0.03
 """A plane bounds the scene when at most this fraction of the other splats lies on its far side."""
 MIN_CLUSTER = 20
 """Clusters with fewer splats are noise (label -1)."""
-BORDER_REACH = 2.0
-"""A sparse splat joins the segments of its nearest dense splat within this many of its spacings."""
 LINK_NEIGHBOURS = 32
 """Link candidates per splat in the clustering (its nearest neighbours)."""
 STAND_FRAC = 0.8
@@ -548,11 +546,11 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
     sparse = idx[~dense[idx] & (room[idx] < 0) & (support[idx] < 0)]
     core = idx[dense[idx] & (top[idx] >= 0)]
     core = core[~grounded[top[core]]] if grounded.size else core
-    if sparse.size and core.size:
+    if sparse.size and core.size and cfg.geometry_border_reach > 0:
         from scipy.spatial import cKDTree
 
         d, j = cKDTree(xyz[core]).query(xyz[sparse], k=1)
-        near = d <= BORDER_REACH * local[core[np.minimum(j, core.size - 1)]]
+        near = d <= cfg.geometry_border_reach * local[core[np.minimum(j, core.size - 1)]]
         src, dst = core[j[near]], sparse[near]
         for name, lab in zip(names, parts):
             if name not in ("room", "support"):

@@ -45,6 +45,7 @@ supervision:
   geometry_descriptor_weight: 1.0
   geometry_radii: [1.5, 2.0, 3.0]
   geometry_dense: 4.0
+  geometry_border_reach: 2.0
   geometry_plane_tol: 1.0
   geometry_plane_min_frac: 0.02
   geometry_inner_min_frac: 0.15
