@@ -147,7 +147,9 @@ class SupervisionConfig:
     the segments of its nearest densely sampled splat when that splat lies within this many of the
     dense splat's spacings, as DBSCAN's border points join a cluster without linking two; segments
     standing on a surface that bounds the scene take none (the sparse splats around them are the
-    room's). 0: none join."""
+    room's). 0: none join. On DTU scan37 the border is a halo of white table around the bricks, but
+    without it the exported coarse level lost the foreground (0.853 at 2, 0.862 at 1, 0.522 at 0:
+    docs/METHOD.md section 2)."""
     geometry_plane_tol: float = 1.0
     """Support planes: inlier distance in spacings."""
     geometry_plane_min_frac: float = 0.02
