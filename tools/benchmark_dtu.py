@@ -212,10 +212,11 @@ def main() -> int:
     ap.add_argument("--write", action="store_true", help="write the 'dtu' section of BENCHMARKS.md")
     args = ap.parse_args()
     os.environ.setdefault("H2G_PROGRESS", "0")
-    from h2g_points.config import load_config
+    from h2g_points.config import apply_num_threads, load_config
     from h2g_points.layout import OutDir
 
     cfg = load_config(args.config, args.set)
+    apply_num_threads(cfg)  # also when the run has finished: the machine line names its threads
     out = OutDir(args.out)
     t0 = time.perf_counter()
     if not out.hierarchy_json.exists() or not out.renders_dir.exists():
