@@ -107,7 +107,7 @@ def _prepare(args, cfg) -> tuple[Path, Path, dict]:
             raise SystemExit(f"--out {out}: expected the scene in {scene_dir} (as 'h2g-points demo' writes)")
     else:
         from h2g_points.scene.synth import make_synthetic_scene
-        from h2g_points.train.pipeline import run_all
+        from h2g_points.pipeline import run_all
 
         out = root / f"out_{args.preset}"
         scene_dir = out / "scene"
