@@ -21,6 +21,8 @@
 //   fill_lower(g [n,n] f64): the upper triangle copied into the lower one, in place (numpy's matmul
 //       does this after its syrk; hdbscan_tree.gram calls the same syrk, then this).
 //   label(sorted_mst [n-1, 3] f64) -> [n-1, 4] f64, hdbscan's label (union-find relabelling).
+//   submatrix(g [n,n] f64, pos [m] i64, out=None) -> [m, m] f64, g[pos][:, pos] (numpy's np.ix_ gather,
+//       faster; into out where given).
 //   condense_tree(slt [n-1, 4] f64, min_cluster_size) -> (parent, child, lambda_val, child_size),
 //       the columns of hdbscan's condense_tree, row for row.
 //
@@ -36,7 +38,7 @@
 #include <stdexcept>
 #include <vector>
 
-#if defined(__AVX512F__)
+#if defined(__AVX512F__) || defined(__AVX2__)
 #include <immintrin.h>
 #endif
 
@@ -47,23 +49,78 @@ namespace {
 // The k-th smallest (1-based) of the n - 1 off-diagonal values of row j of d2 (the diagonal, the
 // smallest value, is index 0 of numpy's partition, so this is its index k). Only the value is used,
 // and the k-th smallest of a multiset does not depend on the order in which it is read, so any exact
-// selection gives the same bits. Here: the k-th smallest of a window of 2 w + 1 indices around j
-// bounds it from above (the samples are in pixel order, so near indices are often near in feature
-// space and the bound is tight: about 5k values of a 3000-point row of a rendered view are not above
-// it, against about 23k for the first m values of the row that core_distances_select takes), the
-// values not above the bound are gathered (AVX-512 compress-stores) and nth_element picks from those.
+// selection gives the same bits. Here: a max-heap of the k smallest values read so far, fed first
+// with a window of 2 w + 1 indices around j (the samples are in pixel order, so near indices are
+// often near in feature space, and the heap's top, the k-th smallest of the window, is soon a tight
+// bound), then with the rest of the row, of which only the few values under the current top are
+// inserted (four or eight at a time compared with AVX2; most blocks hold none). The top at the end
+// is the k-th smallest of the row. (The first versions took nth_element over the window, then over
+// the values not above its bound; its mispredicted branches cost more than the heap's few inserts.)
 inline double d2_col(const double* gj, const double* sq, double sj, int64_t i) {
     double t = -2.0 * gj[i];
     t = t + sq[i];
     return t + sj;  // d2[i, j] = ((-2 g[i,j]) + sq[i]) + sq[j], g[i,j] == g[j,i]
 }
 
+// A max-heap of k values (h[0] the largest): replace the top with v (v < h[0]) and restore the heap.
+inline void heap_replace_top(double* h, int64_t k, double v) {
+    int64_t i = 0;
+    for (;;) {
+        int64_t c = 2 * i + 1;
+        if (c >= k) break;
+        if (c + 1 < k && h[c + 1] > h[c]) ++c;
+        if (!(h[c] > v)) break;
+        h[i] = h[c];
+        i = c;
+    }
+    h[i] = v;
+}
+
+// The values d2[i, j] of row j for i in [a, b) (j not among them) into the heap h of k values.
+inline void heap_feed(const double* gj, const double* sq, double sj, int64_t a, int64_t b, double* h, int64_t k) {
+    int64_t i = a;
+#if defined(__AVX2__)
+    const __m256d m2 = _mm256_set1_pd(-2.0), vs = _mm256_set1_pd(sj);
+    __m256d top = _mm256_set1_pd(h[0]);
+    for (; i + 8 <= b; i += 8) {  // the same operations as d2_col, so the same bits
+        __m256d t0 = _mm256_mul_pd(m2, _mm256_loadu_pd(gj + i));
+        __m256d t1 = _mm256_mul_pd(m2, _mm256_loadu_pd(gj + i + 4));
+        t0 = _mm256_add_pd(_mm256_add_pd(t0, _mm256_loadu_pd(sq + i)), vs);
+        t1 = _mm256_add_pd(_mm256_add_pd(t1, _mm256_loadu_pd(sq + i + 4)), vs);
+        unsigned m = (unsigned)_mm256_movemask_pd(_mm256_cmp_pd(t0, top, _CMP_LT_OQ)) |
+                     ((unsigned)_mm256_movemask_pd(_mm256_cmp_pd(t1, top, _CMP_LT_OQ)) << 4);
+        if (m) {
+            alignas(32) double buf[8];
+            _mm256_store_pd(buf, t0);
+            _mm256_store_pd(buf + 4, t1);
+            while (m) {
+                const double v = buf[__builtin_ctz(m)];
+                if (v < h[0]) heap_replace_top(h, k, v);
+                m &= m - 1;
+            }
+            top = _mm256_set1_pd(h[0]);
+        }
+    }
+#endif
+    for (; i < b; ++i) {
+        const double v = d2_col(gj, sq, sj, i);
+        if (v < h[0]) heap_replace_top(h, k, v);
+    }
+}
+
 // Rows [j0, j1) of the lower triangle from the upper one: g[j, i] = g[i, j] for i < j (plain copies).
-// Read as 32-wide column strips of the upper rows, written into rows that the caller reads next.
+// Read as column strips of the upper rows, written into rows that the caller reads next, one
+// 32 x 32 tile at a time (a tile of the source and one of the destination stay in L1; copying a
+// whole strip of rows at once missed the cache at every store).
 void fill_lower_rows(double* g, int64_t n, int64_t j0, int64_t j1) {
-    for (int64_t i = 0; i < j1; ++i) {
-        const double* src = g + i * n;
-        for (int64_t j = std::max(j0, i + 1); j < j1; ++j) g[j * n + i] = src[j];
+    constexpr int64_t T = 32;
+    for (int64_t i0 = 0; i0 < j1; i0 += T) {
+        const int64_t i1 = std::min(i0 + T, j1);
+        for (int64_t j = j0; j < j1; ++j) {
+            double* dst = g + j * n;
+            const int64_t ie = std::min(i1, j);  // i < j
+            for (int64_t i = i0; i < ie; ++i) dst[i] = g[i * n + j];
+        }
     }
 }
 
@@ -71,42 +128,29 @@ void fill_lower_rows(double* g, int64_t n, int64_t j0, int64_t j1) {
 // triangle is filled here, 32 rows at a time just before they are read (then Prim's loop reads the
 // whole matrix), instead of a separate pass over the matrix.
 void core_distances(double* g, const double* sq, int64_t n, int64_t k, double* c2, bool upper_only = false) {
-    constexpr double INF = std::numeric_limits<double>::infinity();
     const int64_t w = std::max<int64_t>(4 * k, 64);  // the window around j
-    std::vector<double> row(n + 8), win(2 * w + 1), keep(n + 8);
+    std::vector<double> heap(k);
+    double* h = heap.data();
     for (int64_t j = 0; j < n; ++j) {
         if (upper_only && j % 32 == 0) fill_lower_rows(g, n, j, std::min<int64_t>(n, j + 32));
         const double* gj = g + j * n;
         const double sj = sq[j];
-        for (int64_t i = 0; i < n; ++i) row[i] = d2_col(gj, sq, sj, i);  // vectorises
-        row[j] = INF;  // k <= n - 1 finite values remain
         const int64_t lo = std::max<int64_t>(0, std::min<int64_t>(j - w, n - (2 * w + 1)));
         const int64_t hi = std::min<int64_t>(n, lo + 2 * w + 1);  // [lo, hi) holds j and >= k + 1 values
-        double kth;
-        if (hi - lo == n) {
-            std::nth_element(row.begin(), row.begin() + (k - 1), row.begin() + n);
-            kth = row[k - 1];
+        // the first k values of the window (j skipped) make the heap, then the rest of it, then the row
+        int64_t i = lo, m = 0;
+        for (; m < k; ++i)
+            if (i != j) h[m++] = d2_col(gj, sq, sj, i);
+        std::make_heap(h, h + k);
+        if (i <= j) {
+            heap_feed(gj, sq, sj, i, j, h, k);
+            heap_feed(gj, sq, sj, j + 1, hi, h, k);
         } else {
-            std::copy(row.begin() + lo, row.begin() + hi, win.begin());
-            std::nth_element(win.begin(), win.begin() + (k - 1), win.begin() + (hi - lo));
-            const double bound = win[k - 1];  // >= the k-th smallest of the whole row
-            int64_t c = 0, i = 0;
-#if defined(__AVX512F__)
-            const __m512d vb = _mm512_set1_pd(bound);
-            for (; i + 8 <= n; i += 8) {  // compress-store the values <= bound
-                const __m512d v = _mm512_loadu_pd(row.data() + i);
-                const __mmask8 mk = _mm512_cmp_pd_mask(v, vb, _CMP_LE_OQ);
-                _mm512_mask_compressstoreu_pd(keep.data() + c, mk, v);
-                c += __builtin_popcount((unsigned)mk);
-            }
-#endif
-            for (; i < n; ++i) {  // branch-free gather of the values <= bound
-                keep[c] = row[i];
-                c += row[i] <= bound;
-            }
-            std::nth_element(keep.begin(), keep.begin() + (k - 1), keep.begin() + c);
-            kth = keep[k - 1];
+            heap_feed(gj, sq, sj, i, hi, h, k);
         }
+        heap_feed(gj, sq, sj, 0, lo, h, k);
+        heap_feed(gj, sq, sj, hi, n, h, k);
+        const double kth = h[0];
         c2[j] = kth > 0.0 ? kth : 0.0;  // np.maximum(d2, 0) before the order statistic
     }
 }
@@ -251,9 +295,79 @@ void prim_avx512(const double* g, const double* sq_in, const double* c2_in, int6
 }
 #endif
 
+#if defined(__AVX2__) && !defined(__AVX512F__)
+// prim_avx512 with 4-wide AVX2 vectors (the same keys, sources and first minima; see there).
+void prim_avx2(const double* g, const double* sq_in, const double* c2_in, int64_t n, double* out) {
+    constexpr double INF = std::numeric_limits<double>::infinity();
+    const int64_t np = (n + 3) & ~int64_t(3);
+    std::vector<double> cur(np, INF), curT(np, -INF), sq(np, 0.0), c2(np, 0.0);
+    std::vector<int64_t> src(np, 0);
+    std::fill(cur.begin(), cur.begin() + n, DBL_MAX);
+    std::fill(curT.begin(), curT.begin() + n, INF);
+    std::copy(sq_in, sq_in + n, sq.begin());
+    std::copy(c2_in, c2_in + n, c2.begin());
+    const int64_t nfull = n & ~int64_t(3);
+    const int64_t rem = n - nfull;
+    const __m256i tail = _mm256_set_epi64x(rem > 3 ? -1 : 0, rem > 2 ? -1 : 0, rem > 1 ? -1 : 0, rem > 0 ? -1 : 0);
+    const __m256d m2 = _mm256_set1_pd(-2.0);
+    const __m256d step = _mm256_set1_pd(4.0);
+    int64_t node = 0;
+    for (int64_t it = 1; it < n; ++it) {
+        cur[node] = INF;  // in the tree
+        curT[node] = -INF;
+        const double* gu = g + node * n;
+        const __m256d su = _mm256_set1_pd(sq[node]), cu = _mm256_set1_pd(c2[node]);
+        const __m256i vnode = _mm256_set1_epi64x(node);
+        __m256d bestv = _mm256_set1_pd(DBL_MAX);
+        __m256d besti = _mm256_setzero_pd();  // indices as doubles (exact below 2^53)
+        __m256d idx = _mm256_set_pd(3.0, 2.0, 1.0, 0.0);
+        for (int64_t j0 = 0; j0 < np; j0 += 4) {
+            const __m256d gv = j0 < nfull ? _mm256_loadu_pd(gu + j0) : _mm256_maskload_pd(gu + j0, tail);
+            __m256d t = _mm256_mul_pd(m2, gv);
+            t = _mm256_add_pd(t, su);
+            t = _mm256_add_pd(t, _mm256_loadu_pd(sq.data() + j0));  // d2[node, j]
+            t = _mm256_max_pd(t, _mm256_loadu_pd(c2.data() + j0));   // t > c2 ? t : c2
+            t = _mm256_max_pd(t, cu);
+            __m256d c = _mm256_loadu_pd(cur.data() + j0);
+            const __m256d ct = _mm256_loadu_pd(curT.data() + j0);
+            const __m256d maybe = _mm256_cmp_pd(t, ct, _CMP_LT_OQ);
+            if (_mm256_movemask_pd(maybe)) {
+                const __m256d d = _mm256_sqrt_pd(t);
+                const __m256d lower = _mm256_and_pd(maybe, _mm256_cmp_pd(d, c, _CMP_LT_OQ));
+                c = _mm256_blendv_pd(c, d, lower);
+                _mm256_storeu_pd(cur.data() + j0, c);
+                _mm256_storeu_pd(curT.data() + j0, _mm256_blendv_pd(ct, t, lower));
+                _mm256_maskstore_epi64(reinterpret_cast<long long*>(src.data() + j0), _mm256_castpd_si256(lower), vnode);
+            }
+            const __m256d lt = _mm256_cmp_pd(c, bestv, _CMP_LT_OQ);
+            bestv = _mm256_blendv_pd(bestv, c, lt);
+            besti = _mm256_blendv_pd(besti, idx, lt);
+            idx = _mm256_add_pd(idx, step);
+        }
+        alignas(32) double bv[4], bi[4];
+        _mm256_store_pd(bv, bestv);
+        _mm256_store_pd(bi, besti);
+        double best = bv[0];
+        for (int l = 1; l < 4; ++l) best = bv[l] < best ? bv[l] : best;
+        int64_t best_node = 0;
+        if (best < DBL_MAX) {  // the smallest index among the lanes that hold the minimum
+            best_node = std::numeric_limits<int64_t>::max();
+            for (int l = 0; l < 4; ++l)
+                if (bv[l] == best) best_node = std::min<int64_t>(best_node, (int64_t)bi[l]);
+        }
+        out[3 * (it - 1) + 0] = (double)src[best_node];
+        out[3 * (it - 1) + 1] = (double)best_node;
+        out[3 * (it - 1) + 2] = best;
+        node = best_node;
+    }
+}
+#endif
+
 void prim(const double* g, const double* sq, const double* c2, int64_t n, double* out, bool portable) {
 #if defined(__AVX512F__)
     if (!portable) return prim_avx512(g, sq, c2, n, out);
+#elif defined(__AVX2__)
+    if (!portable) return prim_avx2(g, sq, c2, n, out);
 #endif
     (void)portable;
     prim_scalar(g, sq, c2, n, out);
@@ -415,6 +529,55 @@ void fill_lower_py(py::array_t<double, py::array::c_style> g) {
     }
 }
 
+// g[pos][:, pos] for g [n, n] and int64 positions pos [m] (each in [0, n)): a new [m, m] array.
+// out: None, or a C-contiguous float64 [m, m] array to write (and return) instead of a new one.
+py::array_t<double> submatrix_py(const F64& g, const py::array_t<int64_t, py::array::c_style>& pos, py::object out_obj) {
+    if (g.ndim() != 2 || g.shape(0) != g.shape(1)) throw std::invalid_argument("_hdbscan_core.submatrix: g must be [n, n]");
+    if (pos.ndim() != 1) throw std::invalid_argument("_hdbscan_core.submatrix: pos must be [m]");
+    const int64_t n = g.shape(0), m = pos.shape(0);
+    const int64_t* pp = pos.data();
+    for (int64_t a = 0; a < m; ++a)
+        if (pp[a] < 0 || pp[a] >= n) throw std::invalid_argument("_hdbscan_core.submatrix: position out of range");
+    py::array_t<double, py::array::c_style> out;
+    if (out_obj.is_none()) {
+        out = py::array_t<double, py::array::c_style>({m, m});
+    } else {
+        if (!py::isinstance<py::array_t<double, py::array::c_style>>(out_obj))
+            throw std::invalid_argument("_hdbscan_core.submatrix: out must be a C-contiguous float64 array");
+        out = out_obj.cast<py::array_t<double, py::array::c_style>>();
+        if (out.ndim() != 2 || out.shape(0) != m || out.shape(1) != m || !out.writeable())
+            throw std::invalid_argument("_hdbscan_core.submatrix: out must be a writeable [m, m] array");
+        if (out.data() == g.data()) throw std::invalid_argument("_hdbscan_core.submatrix: out must not be g");
+    }
+    const double* pg = g.data();
+    double* po = out.mutable_data();
+    {
+        py::gil_scoped_release release;
+        // runs of consecutive positions (a child's pixels are mostly runs of its parent's), copied whole
+        std::vector<int64_t> run_at, run_len;
+        for (int64_t b = 0; b < m;) {
+            int64_t e = b + 1;
+            while (e < m && pp[e] == pp[e - 1] + 1) ++e;
+            run_at.push_back(b);
+            run_len.push_back(e - b);
+            b = e;
+        }
+        const size_t runs = run_at.size();
+        for (int64_t a = 0; a < m; ++a) {
+            const double* src = pg + pp[a] * n;
+            double* dst = po + a * m;
+            for (size_t r = 0; r < runs; ++r) {
+                const int64_t b = run_at[r], len = run_len[r];
+                if (len == 1)
+                    dst[b] = src[pp[b]];
+                else
+                    std::copy(src + pp[b], src + pp[b] + len, dst + b);
+            }
+        }
+    }
+    return out;
+}
+
 py::array_t<double> label_py(const F64& L) {
     if (L.ndim() != 2 || L.shape(1) != 3) throw std::invalid_argument("_hdbscan_core.label: expected [m, 3]");
     const int64_t m = L.shape(0);
@@ -471,6 +634,8 @@ PYBIND11_MODULE(_hdbscan_core, mod) {
             py::arg("portable") = false, py::arg("upper_only") = false);
 #if defined(__AVX512F__)
     mod.attr("simd") = "avx512";
+#elif defined(__AVX2__)
+    mod.attr("simd") = "avx2";
 #else
     mod.attr("simd") = "portable";
 #endif
@@ -478,5 +643,7 @@ PYBIND11_MODULE(_hdbscan_core, mod) {
             py::arg("portable") = false);
     mod.def("fill_lower", &fill_lower_py, py::arg("g").noconvert());
     mod.def("label", &label_py, py::arg("sorted_mst").noconvert());
+    mod.def("submatrix", &submatrix_py, py::arg("g").noconvert(), py::arg("pos").noconvert(),
+            py::arg("out") = py::none());
     mod.def("condense_tree", &condense_py, py::arg("single_linkage_tree").noconvert(), py::arg("min_cluster_size"));
 }
