@@ -3,7 +3,11 @@
 - :func:`h2g_points.utils.hdbscan_tree.generic_single_linkage`, compiled and numpy backends, against
   ``hdbscan.HDBSCAN(algorithm="generic")``'s single-linkage tree, bit for bit (ties and duplicate
   points included);
-- ``fit_tree`` + ``select`` against fresh ``HDBSCAN(cluster_selection_epsilon=eps)`` fits;
+- ``fit_tree`` + ``select`` against fresh ``HDBSCAN(cluster_selection_epsilon=eps)`` fits, and
+  ``select``'s own excess-of-mass path and ``stability`` against hdbscan's ``get_clusters`` and
+  ``compute_stability``;
+- a subset's Gram matrix cut from its superset's (``subset_gram_exact``, ``submatrix``) against the
+  subset's own product;
 - group-recall candidates (``recursive_hdbscan``) of the fast path, on one thread and on several,
   against the first implementation (``method="reference"``), and so the recall metrics;
 - the 3D Completeness sweep (one sort per map) against a loop over the thresholds.
@@ -164,6 +168,112 @@ def test_fit_tree_then_select_equals_a_fresh_fit_at_every_epsilon(algorithm):
             np.testing.assert_array_equal(select(tree, eps, method), fresh.labels_)
     flat = fit_tree(np.random.default_rng(0).normal(size=(40, 3)), 30, 30, algorithm=algorithm)
     assert not flat.splits and np.all(select(flat, 0.1) == -1)
+
+
+@pytest.mark.parametrize("kind", ["gauss", "ties", "duplicates", "clusters"])
+def test_stability_and_eom_select_equal_hdbscans_bit_for_bit(kind):
+    """``stability`` (no structured sort) is ``compute_stability``, the same keys in the same order and
+    the same bits; ``select``'s excess-of-mass path (cached per tree) gives ``get_clusters``' labels
+    at every epsilon, its float subtree sums and its epsilon search included."""
+    from hdbscan._hdbscan_tree import compute_stability, get_clusters
+
+    from h2g_points.utils.hdbscan_tree import stability
+
+    rng = np.random.default_rng(11)
+    trees = 0
+    for n in (40, 90, 250, 600, 1200):
+        for mcs in (5, 30):
+            x = _points(kind, n, int(rng.integers(2, 10)), n + mcs)
+            if kind == "clusters":  # nested structure: more than one level of clusters
+                x[: n // 2] += 0.004 * rng.normal(size=(n // 2, x.shape[1]))
+            tree = fit_tree(x, mcs, mcs, algorithm="generic")
+            ref = compute_stability(tree.condensed)
+            got = stability(tree.condensed)
+            assert list(got) == list(ref)
+            assert all(np.float64(got[k]).tobytes() == np.float64(ref[k]).tobytes() for k in ref)
+            if not tree.splits:
+                continue
+            trees += 1
+            for eps in (*EPS_SCHEDULE, 1e-9, 0.7, 3.0, 1e3):
+                want = get_clusters(
+                    tree.condensed, dict(ref), "eom", False, False, float(eps), 0, float("inf")
+                )[0]
+                np.testing.assert_array_equal(select(tree, eps), want, err_msg=f"{kind} {n} {mcs} {eps}")
+    assert trees >= 2
+
+
+def test_subset_gram_is_cut_from_the_supersets_bit_for_bit():
+    """The check ``subset_gram_exact`` runs, and ``submatrix`` (new array or ``out``) against
+    ``np.ix_`` and against the subset's own ``gram``."""
+    from h2g_points.utils import hdbscan_tree
+
+    _backend("native")
+    assert hdbscan_tree.subset_gram_exact(256) in (True, False)
+    rng = np.random.default_rng(5)
+    x = (rng.normal(size=(900, 48)) * 10.0 ** rng.integers(-2, 2, size=(1, 48))).astype(np.float32)
+    x = x.astype(np.float64)
+    g = np.empty((900, 900))
+    hdbscan_tree.gram(x, g)
+    for m in (1, 2, 61, 300, 511, 512, 700):
+        pos = np.sort(rng.choice(900, m, replace=False))
+        pos[: m // 2] = np.arange(m // 2) + 5  # a run of consecutive rows, copied whole
+        pos = np.unique(pos)
+        want = g[np.ix_(pos, pos)]
+        assert np.array_equal(hdbscan_tree.submatrix(g, pos), want)
+        out = np.full(2 * pos.size**2, np.nan)[: pos.size**2].reshape(pos.size, pos.size)
+        assert hdbscan_tree.submatrix(g, pos, out) is not None and np.array_equal(out, want)
+        if hdbscan_tree.subset_gram_exact(48) and pos.size >= 2:
+            own = np.empty((pos.size, pos.size))
+            hdbscan_tree.gram(np.ascontiguousarray(x[pos]), own)
+            assert np.array_equal(own, want), m
+    with pytest.raises(ValueError, match="out of range"):
+        native_core().submatrix(g, np.array([0, 900]))
+
+
+def test_nearest_centroid_with_kept_buffers_equals_the_plain_loop():
+    from h2g_points.eval.recall import _nearest_centroid
+
+    rng = np.random.default_rng(2)
+    for dtype in (np.float32, np.float64):
+        x = rng.normal(size=(5000, 24)).astype(dtype)
+        buffers: dict = {}
+        for m, k in ((5000, 3), (37, 9), (4000, 2)):
+            idx = np.sort(rng.choice(5000, m, replace=False))
+            c = rng.normal(size=(k, 24))
+            want = _nearest_centroid(x, idx, c, chunk=1500)
+            assert np.array_equal(_nearest_centroid(x, idx, c, chunk=1500, buffers=buffers), want)
+
+
+def test_recursive_hdbscan_with_cut_gram_matrices_equals_without(monkeypatch):
+    """Children's Gram matrices cut from their parents' (one process) give the candidates of a fresh
+    product per tree, and some trees did take them."""
+    from h2g_points.eval import recall
+    from h2g_points.utils import hdbscan_tree
+
+    _backend("native")
+    x, _ = _view_features(3)
+    kw = dict(min_size=30, max_points=2400, seed=3)  # every leaf sampled whole
+    taken = []
+    fit = hdbscan_tree.fit_tree
+
+    def counting_fit(*a, gram_matrix=None, **k):
+        taken.append(gram_matrix is not None)
+        return fit(*a, gram_matrix=gram_matrix, **k)
+
+    monkeypatch.setattr(hdbscan_tree, "fit_tree", counting_fit)
+    got = recursive_hdbscan(x, EPS_SCHEDULE, **kw)
+    if hdbscan_tree.subset_gram_exact(x.shape[1]):
+        assert any(taken)
+    monkeypatch.setattr(hdbscan_tree, "subset_gram_exact", lambda d: False)
+    taken.clear()
+    ref = recursive_hdbscan(x, EPS_SCHEDULE, **kw)
+    assert not any(taken)
+    assert len(got) == len(ref) and all(np.array_equal(a, b) for a, b in zip(got, ref))
+    first = recursive_hdbscan(x, EPS_SCHEDULE, method="reference", **kw)
+    assert len(got) == len(first) and all(np.array_equal(a, b) for a, b in zip(got, first))
+    monkeypatch.setattr(recall, "_GRAM_KEEP_BYTES", 0)  # over the budget: no matrix kept
+    low = recursive_hdbscan(x, EPS_SCHEDULE, **kw)
+    assert len(low) == len(ref) and all(np.array_equal(a, b) for a, b in zip(low, ref))
 
 
 def _view_features(seed: int, n: int = 2400, dim: int = 12) -> np.ndarray:

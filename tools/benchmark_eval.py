@@ -106,8 +106,8 @@ def _prepare(args, cfg) -> tuple[Path, Path, dict]:
         if not (scene_dir / "gt").is_dir():
             raise SystemExit(f"--out {out}: expected the scene in {scene_dir} (as 'h2g-points demo' writes)")
     else:
-        from h2g_points.scene.synth import make_synthetic_scene
         from h2g_points.pipeline import run_all
+        from h2g_points.scene.synth import make_synthetic_scene
 
         out = root / f"out_{args.preset}"
         scene_dir = out / "scene"

@@ -23,7 +23,11 @@ How it is computed (the candidates do not depend on it; tested against the first
 ``method="reference"``): the trees come from :mod:`h2g_points.utils.hdbscan_tree`, which builds
 hdbscan's ``generic`` single-linkage tree bit for bit with fewer passes over the n x n matrix; the
 trees that one epsilon needs are built together on ``workers`` processes; a leaf whose tree has no
-split at all is not selected from again (every epsilon would leave it whole).
+split at all is not selected from again (every epsilon would leave it whole). On one process, a
+leaf whose HDBSCAN sample is all its pixels and whose tree was just built passes each child that is
+all sampled too the child's rows and columns of its Gram matrix ``X X^T`` (the same bits as the
+child's own product where :func:`h2g_points.utils.hdbscan_tree.subset_gram_exact`, checked at run
+time), so the child's tree skips the product, the largest part of a tree's cost.
 
 Scoring. For every ground-truth group the best IoU over the candidates; mIoU, R@0.50, R@0.75
 (fraction of groups with best IoU >= 0.50 / 0.75). Native uses all candidates; a budget K samples
@@ -51,13 +55,14 @@ RECALL_THRESHOLDS = (0.5, 0.75)
 
 
 class _Leaf:
-    __slots__ = ("idx", "sample", "tree", "done")
+    __slots__ = ("idx", "sample", "tree", "done", "gram")
 
     def __init__(self, idx: np.ndarray, sample: np.ndarray):
         self.idx = idx  # int64 [n] indices into the points
         self.sample = sample  # int64 [s] positions into idx
         self.tree = None  # cached HDBSCAN tree of the sample (a ClusterTree, or the reference's tuple)
         self.done = False  # too small to split again, or its tree never splits
+        self.gram = None  # the sample's Gram matrix, cut from its parent's, until its tree is built
 
 
 def _algorithm(n: int) -> str:
@@ -71,8 +76,9 @@ def _fit_leaf(x, leaf: _Leaf, min_cluster_size: int, min_samples: int, workspace
     if callable(x):
         x = x()
     x = np.asarray(x, dtype=np.float64)  # as the reference fits (float32 maps: an exact cast)
+    g, leaf.gram = leaf.gram, None
     leaf.tree = fit_tree(
-        x, min_cluster_size, min_samples, algorithm=_algorithm(x.shape[0]), workspace=workspace
+        x, min_cluster_size, min_samples, algorithm=_algorithm(x.shape[0]), workspace=workspace, gram_matrix=g
     )
 
 
@@ -124,20 +130,84 @@ def _hdbscan_labels_reference(x, leaf: _Leaf, eps: float, min_cluster_size: int,
 
 
 def _nearest_centroid(
-    x: np.ndarray, idx: np.ndarray, centroids: np.ndarray, chunk: int = 32768
+    x: np.ndarray, idx: np.ndarray, centroids: np.ndarray, chunk: int = 32768, buffers: dict | None = None
 ) -> np.ndarray:
-    """Index of the nearest centroid of every point x[idx] (gathered in chunks to bound memory)."""
+    """Index of the nearest centroid of every point x[idx] (gathered in chunks to bound memory).
+
+    buffers: a dict that keeps the chunk's work arrays between calls (fewer fresh pages; the same
+    products and the same arithmetic: ``c2 - 2 (xs @ c.T)``, the doubling in x's precision)."""
     out = np.empty(idx.size, dtype=np.int64)
     c = centroids.astype(x.dtype)
     c2 = np.sum(c.astype(np.float64) ** 2, axis=1)
+    if buffers is None:
+        for s in range(0, idx.size, chunk):
+            xs = x[idx[s : s + chunk]]
+            d = c2[None, :] - 2.0 * (xs @ c.T)
+            out[s : s + chunk] = np.argmin(d, axis=1)
+        return out
+    rows, k = min(chunk, idx.size), c.shape[0]
+    xs_buf = _buffer(buffers, "xs", rows * x.shape[1], x.dtype)
+    p_buf = _buffer(buffers, "prod", rows * k, np.result_type(x.dtype, c.dtype))
+    d_buf = _buffer(buffers, "d", rows * k, np.result_type(c2.dtype, p_buf.dtype))
+    two = p_buf.dtype.type(2.0)  # 2.0 * (xs @ c.T) keeps the product's precision (a weak Python float)
     for s in range(0, idx.size, chunk):
-        xs = x[idx[s : s + chunk]]
-        d = c2[None, :] - 2.0 * (xs @ c.T)
+        sub = idx[s : s + chunk]
+        m = sub.size
+        xs = xs_buf[: m * x.shape[1]].reshape(m, x.shape[1])
+        np.take(x, sub, axis=0, out=xs, mode="clip")  # (indices in range; "raise" would buffer)
+        prod = p_buf[: m * k].reshape(m, k)
+        np.matmul(xs, c.T, out=prod)
+        np.multiply(prod, two, out=prod)
+        d = d_buf[: m * k].reshape(m, k)
+        np.subtract(c2[None, :], prod, out=d)
         out[s : s + chunk] = np.argmin(d, axis=1)
     return out
 
 
+def _buffer(buffers: dict, name: str, size: int, dtype) -> np.ndarray:
+    """A flat work array of at least ``size`` elements of ``dtype``, kept in ``buffers``."""
+    b = buffers.get(name)
+    if b is None or b.dtype != dtype or b.size < size:
+        b = buffers[name] = np.empty(max(size, 1), dtype=dtype)
+    return b
+
+
+class _GramPool:
+    """Flat float64 buffers for the children's Gram matrices, handed back after their trees are
+    built and reused (each fresh matrix would page-fault its memory in again): at most ``max_bytes``
+    and 64 buffers wait, the largest kept."""
+
+    def __init__(self, max_bytes: int):
+        self.free: list[np.ndarray] = []
+        self.bytes = 0
+        self.max_bytes = max_bytes
+
+    def take(self, m: int) -> np.ndarray:
+        best = None
+        for i, b in enumerate(self.free):
+            if b.size >= m * m and (best is None or b.size < self.free[best].size):
+                best = i
+        if best is None:
+            return np.empty((m, m))
+        flat = self.free.pop(best)
+        self.bytes -= flat.nbytes
+        return flat[: m * m].reshape(m, m)
+
+    def give(self, g: np.ndarray) -> None:
+        flat = g
+        while flat.base is not None:  # the whole buffer that g is a view of
+            flat = flat.base
+        if not isinstance(flat, np.ndarray) or flat.dtype != np.float64 or not flat.flags.c_contiguous:
+            return
+        self.free.append(flat.reshape(-1))
+        self.bytes += flat.nbytes
+        while self.free and (self.bytes > self.max_bytes or len(self.free) > 64):
+            small = min(range(len(self.free)), key=lambda i: self.free[i].size)
+            self.bytes -= self.free.pop(small).nbytes
+
+
 _PARALLEL_MIN_POINTS = 1000  # smaller trees are built in this process while the workers run
+_GRAM_KEEP_BYTES = 256 << 20  # at most this much of the children's Gram matrices waits for their trees
 
 
 def worker_pool(workers: int):
@@ -258,6 +328,17 @@ def recursive_hdbscan(
 
     leaves = [make_leaf(np.arange(x_all.shape[0], dtype=np.int64))]
     candidates: list[np.ndarray] = []
+    # one process: each tree is built just before its leaf is selected from, so that the leaf's Gram
+    # matrix is still in the workspace when its children are cut out (see the module docstring)
+    serial = fast and fitter.workers == 1
+    reuse = serial and _algorithm(max_points) == "generic"
+    if reuse:
+        from h2g_points.utils.hdbscan_tree import submatrix, subset_gram_exact
+
+        reuse = subset_gram_exact(x_all.shape[1])
+    kept_bytes = 0
+    pool = _GramPool(_GRAM_KEEP_BYTES)
+    buffers: dict = {}
     from threadpoolctl import threadpool_limits
 
     from h2g_points.utils.progress import progress
@@ -267,7 +348,8 @@ def recursive_hdbscan(
     limits = threadpool_limits(1, user_api="blas") if fast else None
     try:
         for eps in bar:
-            if fast:  # the trees this epsilon needs, built together (the order of the leaves is kept)
+            # the trees this epsilon needs, built together on the workers (the order of the leaves is kept)
+            if fast and not serial:
                 fitter.fit_all(
                     [
                         (lambda leaf=leaf: leaf_features(leaf), leaf, min_size, min_samples)
@@ -283,39 +365,63 @@ def recursive_hdbscan(
                     leaf.done = True
                     next_leaves.append(leaf)
                     continue
-                if fast:
-                    if leaf.tree is None:  # fit_all built the others
-                        _fit_leaf(sample_features(leaf), leaf, min_size, min_samples, fitter.workspace)
-                    if not leaf.tree.splits:  # all noise at every epsilon: it stays a leaf
-                        leaf.done = True
+                g_own = None  # the leaf's own Gram matrix (cut from its parent's), if it had one
+                try:
+                    g_leaf = None  # the leaf's Gram matrix, where its tree was built just now
+                    xs = None  # the leaf's sample features (float64), where they were gathered just now
+                    if fast:
+                        if leaf.tree is None:  # fit_all built the others
+                            g_own = leaf.gram
+                            xs = sample_features(leaf)
+                            _fit_leaf(xs, leaf, min_size, min_samples, fitter.workspace)
+                            if reuse and leaf.sample.size == leaf.idx.size:  # sampled whole
+                                g_leaf = fitter.workspace.last
+                            if g_own is not None:  # to the pool (below) once the children are cut
+                                kept_bytes -= g_own.nbytes
+                        if not leaf.tree.splits:  # all noise at every epsilon: it stays a leaf
+                            leaf.done = True
+                            next_leaves.append(leaf)
+                            continue
+                        labels = _hdbscan_labels(None, leaf, eps, min_size, min_samples)
+                    else:
+                        labels = _hdbscan_labels_reference(
+                            lambda leaf=leaf: sample_features(leaf), leaf, eps, min_size, min_samples
+                        )
+                    ids = np.unique(labels[labels >= 0])
+                    if ids.size < 2:
                         next_leaves.append(leaf)
                         continue
-                    labels = _hdbscan_labels(None, leaf, eps, min_size, min_samples)
-                else:
-                    labels = _hdbscan_labels_reference(
-                        lambda leaf=leaf: sample_features(leaf), leaf, eps, min_size, min_samples
-                    )
-                ids = np.unique(labels[labels >= 0])
-                if ids.size < 2:
-                    next_leaves.append(leaf)
-                    continue
-                xs = sample_features(leaf)
-                centroids = np.stack([xs[labels == k].mean(axis=0) for k in ids])
-                # every pixel of the leaf gets the nearest centroid; clustered sample points keep their label
-                full = _nearest_centroid(x_all, leaf.idx, centroids)
-                lab_pos = np.searchsorted(ids, labels[labels >= 0])
-                full[leaf.sample[labels >= 0]] = lab_pos
-                counts = np.bincount(full, minlength=ids.size)
-                kept = np.flatnonzero(counts >= min_size)
-                if kept.size < 2:
-                    next_leaves.append(leaf)
-                    continue
-                for k in kept:
-                    idx = leaf.idx[full == k]
-                    candidates.append(idx)
-                    next_leaves.append(make_leaf(idx))
-                    if len(candidates) >= max_nodes:
-                        break
+                    if xs is None:
+                        xs = sample_features(leaf)
+                    centroids = np.stack([xs[labels == k].mean(axis=0) for k in ids])
+                    # every pixel of the leaf gets the nearest centroid; clustered sample points keep their label
+                    full = _nearest_centroid(x_all, leaf.idx, centroids, buffers=buffers if fast else None)
+                    lab_pos = np.searchsorted(ids, labels[labels >= 0])
+                    full[leaf.sample[labels >= 0]] = lab_pos
+                    counts = np.bincount(full, minlength=ids.size)
+                    kept = np.flatnonzero(counts >= min_size)
+                    if kept.size < 2:
+                        next_leaves.append(leaf)
+                        continue
+                    for k in kept:
+                        pos = np.flatnonzero(full == k)
+                        idx = leaf.idx[pos]
+                        candidates.append(idx)
+                        child = make_leaf(idx)
+                        if (
+                            g_leaf is not None
+                            and child.sample.size == idx.size  # sampled whole: its sample is pos of g_leaf
+                            and splittable(child)
+                            and kept_bytes + 8 * idx.size**2 <= _GRAM_KEEP_BYTES
+                        ):
+                            child.gram = submatrix(g_leaf, pos, pool.take(idx.size))
+                            kept_bytes += child.gram.nbytes
+                        next_leaves.append(child)
+                        if len(candidates) >= max_nodes:
+                            break
+                finally:
+                    if g_own is not None:
+                        pool.give(g_own)
             leaves = next_leaves
             if len(candidates) >= max_nodes:
                 break

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import os
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -65,6 +65,8 @@ class ClusterTree:
     condensed: np.ndarray
     """hdbscan's condensed tree (structured array: parent, child, lambda_val, child_size)."""
     stability: dict
+    _eom: object = field(default=None, init=False, repr=False, compare=False)
+    """:func:`select`'s epsilon-independent part (the excess-of-mass clusters), built at its first call."""
 
     @property
     def splits(self) -> bool:
@@ -74,10 +76,15 @@ class ClusterTree:
 
 class Workspace:
     """A reusable n x n float64 buffer, so that repeated fits do not page-fault a fresh matrix each
-    time. One per thread."""
+    time. One per thread.
+
+    ``last``: the Gram matrix ``X X^T`` of the latest :func:`generic_single_linkage` that ran here,
+    whole (both triangles), while the next fit has not overwritten it; None where it was not kept
+    (the numpy backend overwrites it)."""
 
     def __init__(self) -> None:
         self._buf = np.empty(0, np.float64)
+        self.last: np.ndarray | None = None
 
     def matrix(self, n: int) -> np.ndarray:
         if self._buf.size < n * n:
@@ -154,17 +161,69 @@ def gram(x: np.ndarray, out: np.ndarray, upper_only: bool = False) -> bool:
     return False
 
 
+_SUBSET_EXACT: dict = {}
+
+
+def subset_gram_exact(d: int) -> bool:
+    """Whether :func:`gram` of a subset of rows equals the same rows and columns of the Gram matrix of
+    the whole set, bit for bit, for points of dimension ``d`` (checked once per process and ``d``).
+
+    Each entry of ``X X^T`` is the dot product of two rows; BLAS kernels accumulate it over the
+    shared dimension in an order that does not depend on where the pair sits in the matrix, so the
+    subset's Gram matrix is a submatrix of the whole one. That is what this checks, on random points
+    with sizes on both sides of ``_GRAM_MIN_POINTS`` and of the kernels' tile widths; where it does
+    not hold (another BLAS), callers compute every Gram matrix afresh."""
+    d = int(d)
+    if d not in _SUBSET_EXACT:
+        ok = native_core() is not None
+        if ok:
+            rng = np.random.default_rng(12345)
+            x = rng.normal(size=(1100, d)).astype(np.float32).astype(np.float64)
+            x[:, : max(1, d // 3)] *= 1e-3  # mixed magnitudes, so that rounding differs between orders
+            g = np.empty((1100, 1100))
+            gram(x, g)
+            for m in (1000, 700, 513, 512, 511, 300, 97, 61, 60, 33, 2):
+                sub = np.sort(rng.choice(1100, m, replace=False))
+                gs = np.empty((m, m))
+                gram(np.ascontiguousarray(x[sub]), gs)
+                if not np.array_equal(gs, g[np.ix_(sub, sub)]):
+                    ok = False
+                    break
+        _SUBSET_EXACT[d] = ok
+    return _SUBSET_EXACT[d]
+
+
+def submatrix(g: np.ndarray, pos: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """``g[np.ix_(pos, pos)]``, by the compiled core where it is built; into ``out`` (float64
+    [m, m], C-contiguous, not ``g``) where given."""
+    core = native_core()
+    pos = np.ascontiguousarray(pos, dtype=np.int64)
+    if core is not None and hasattr(core, "submatrix") and g.dtype == np.float64 and g.flags.c_contiguous:
+        return core.submatrix(g, pos, out)
+    if out is None:
+        return g[np.ix_(pos, pos)]
+    out[...] = g[np.ix_(pos, pos)]
+    return out
+
+
 def _block_rows(n: int) -> int:
     return max(8, (1 << 16) // max(1, n))  # ~512 KiB of float64 per block
 
 
 def generic_single_linkage(
-    x: np.ndarray, min_samples: int, workspace: Workspace | None = None, backend: str = "auto"
+    x: np.ndarray,
+    min_samples: int,
+    workspace: Workspace | None = None,
+    backend: str = "auto",
+    gram_matrix: np.ndarray | None = None,
 ) -> np.ndarray:
     """hdbscan's single-linkage tree of ``x`` [S, D] for ``algorithm="generic"``, bit for bit.
 
     Returns float64 [S - 1, 4] (left, right, distance, size), as ``HDBSCAN(...)._single_linkage_tree``.
     backend: ``"native"``, ``"numpy"`` or ``"auto"`` (native when built).
+    gram_matrix: ``x x^T`` [S, S] as :func:`gram` computes it, when the caller has it (rows and
+    columns of a superset's matrix where :func:`subset_gram_exact`); it is not written here (the
+    native backend), or overwritten (the numpy one).
     """
     if backend not in ("auto", "native", "numpy"):
         raise ValueError(
@@ -178,15 +237,23 @@ def generic_single_linkage(
     if n < 2:
         raise ValueError(f"generic_single_linkage: expected at least 2 points, got {n}")
     k = max(1, min(n - 1, int(min_samples)))  # hdbscan.hdbscan() and mutual_reachability() clamp so
-    g = (workspace or Workspace()).matrix(n)
+    ws = workspace or Workspace()
+    ws.last = None
     upper = False
-    if core is not None:  # the product sklearn's euclidean_distances takes (numpy's syrk), bit for bit
-        upper = gram(x, g, upper_only=hasattr(core, "fill_lower"))
+    if gram_matrix is not None:
+        if gram_matrix.shape != (n, n) or gram_matrix.dtype != np.float64:
+            raise ValueError(f"generic_single_linkage: gram_matrix expected float64 [{n}, {n}]")
+        g = np.ascontiguousarray(gram_matrix)
     else:
-        np.matmul(x, x.T, out=g)  # the product sklearn's euclidean_distances takes (symmetric: syrk)
+        g = ws.matrix(n)
+        if core is not None:  # the product sklearn's euclidean_distances takes (numpy's syrk), bit for bit
+            upper = gram(x, g, upper_only=hasattr(core, "fill_lower"))
+        else:
+            np.matmul(x, x.T, out=g)  # the product sklearn's euclidean_distances takes (symmetric: syrk)
     sq = np.einsum("ij,ij->i", x, x)  # sklearn's row_norms(squared=True)
     if core is not None:
         mst = core.mst(g, sq, k, upper_only=True) if upper else core.mst(g, sq, k)
+        ws.last = g  # whole again (mst(upper_only=True) filled the lower triangle as it read it)
         mst = mst[np.argsort(mst.T[2]), :]  # as hdbscan's _hdbscan_generic sorts (same kind, same ties)
         return core.label(mst)
     return _numpy_single_linkage(g, sq, k)
@@ -239,17 +306,19 @@ def fit_tree(
     algorithm: str = "best",
     workspace: Workspace | None = None,
     backend: str = "auto",
+    gram_matrix: np.ndarray | None = None,
 ) -> ClusterTree:
     """HDBSCAN's condensed tree and stabilities of ``x`` [S, D] (independent of epsilon).
 
     ``algorithm`` as ``hdbscan.HDBSCAN``'s; ``"generic"`` runs :func:`generic_single_linkage` (with
-    ``backend``).
+    ``backend`` and ``gram_matrix``; other algorithms ignore ``gram_matrix``).
     """
-    from hdbscan._hdbscan_tree import compute_stability
 
     min_samples = min_cluster_size if min_samples is None else int(min_samples)
+    if workspace is not None:
+        workspace.last = None
     if algorithm == "generic":
-        slt = generic_single_linkage(x, min_samples, workspace, backend)
+        slt = generic_single_linkage(x, min_samples, workspace, backend, gram_matrix)
     else:
         import hdbscan
 
@@ -263,7 +332,37 @@ def fit_tree(
             ).fit(x)
         slt = model._single_linkage_tree
     condensed = condense(slt, int(min_cluster_size), backend)
-    return ClusterTree(condensed, compute_stability(condensed))
+    return ClusterTree(condensed, stability(condensed))
+
+
+def stability(condensed: np.ndarray) -> dict:
+    """hdbscan's ``compute_stability`` (the same dict: float64 cluster ids to float64 stabilities, the
+    same sums in the same order) without its sort of the structured rows.
+
+    Each cluster but the root is the child of one row; its birth is that row's lambda (the root's is
+    0), and the stability of cluster c sums ``(lambda - birth[c]) * child_size`` over the rows with
+    parent c in row order (``np.add.at`` adds unbuffered, in index order, as hdbscan's loop does).
+    Trees where a child repeats (not one of hdbscan's condensed trees) go to hdbscan's own function."""
+    from hdbscan._hdbscan_tree import compute_stability
+
+    parent = np.asarray(condensed["parent"], dtype=np.intp)
+    child = np.asarray(condensed["child"], dtype=np.intp)
+    lam = np.asarray(condensed["lambda_val"], dtype=np.float64)
+    size = np.asarray(condensed["child_size"], dtype=np.intp)
+    if parent.size == 0:
+        return compute_stability(condensed)
+    root, top = int(parent.min()), int(parent.max())
+    largest_child = max(int(child.max()), root)
+    seen = np.zeros(largest_child + 1, dtype=np.intp)
+    np.add.at(seen, child, 1)
+    if seen.max() > 1 or child.min() < 0:
+        return compute_stability(condensed)
+    births = np.full(largest_child + 1, np.nan)
+    births[child] = lam
+    births[root] = 0.0
+    result = np.zeros(top - root + 1)
+    np.add.at(result, parent - root, (lam - births[parent]) * size.astype(np.float64))
+    return dict(np.vstack((np.arange(root, top + 1), result)).T)
 
 
 CONDENSED_DTYPE = np.dtype(
@@ -296,6 +395,10 @@ def select(
     """
     from hdbscan._hdbscan_tree import get_clusters
 
+    if method == "eom" and not allow_single_cluster and float(eps) != 0.0:
+        labels = _select_eom(tree, float(eps))
+        if labels is not None:
+            return labels
     labels, _, _ = get_clusters(
         tree.condensed,
         dict(tree.stability),  # get_clusters overwrites stabilities in place
@@ -307,3 +410,109 @@ def select(
         float("inf"),
     )
     return np.asarray(labels)
+
+
+class _EOM:
+    """The epsilon-independent part of hdbscan's ``get_clusters`` for ``"eom"`` without a single
+    cluster: the excess-of-mass clusters and the lookups of the epsilon search and the labelling."""
+
+    __slots__ = ("root", "eom", "child_lookup", "children", "clusters", "parent_of", "point_parent")
+
+    def __init__(self, tree: ClusterTree):
+        c = tree.condensed
+        parent = np.asarray(c["parent"], dtype=np.intp)
+        child = np.asarray(c["child"], dtype=np.intp)
+        lam = np.asarray(c["lambda_val"], dtype=np.float64)
+        size = np.asarray(c["child_size"], dtype=np.intp)
+        stab = dict(tree.stability)  # overwritten below, as get_clusters does with its copy
+        node_list = [int(n) for n in sorted(stab.keys(), reverse=True)[:-1]]  # (exclude root)
+        ct = size > 1
+        ct_parent, ct_child, ct_lam = parent[ct].tolist(), child[ct].tolist(), lam[ct].tolist()
+        children: dict = {}
+        for p, ch in zip(ct_parent, ct_child):
+            children.setdefault(p, []).append(ch)
+        is_cluster = {n: True for n in node_list}
+        for node in node_list:  # hdbscan's loop: its float (C float) subtree sum, its comparisons
+            sub = np.float32(0.0)
+            for ch in children.get(node, []):
+                sub = np.float32(float(sub) + stab[ch])
+            if float(sub) > stab[node]:
+                is_cluster[node] = False
+                stab[node] = float(sub)
+            else:
+                for s in _bfs(children, node):
+                    if s != node:
+                        is_cluster[s] = False
+        self.eom = [n for n in is_cluster if is_cluster[n]]
+        self.root = int(parent.min())
+        self.child_lookup = dict(zip(ct_child, zip(ct_parent, ct_lam)))
+        self.children = children
+        self.clusters = list(is_cluster)  # the non-root clusters, as get_clusters keys them
+        # labelling: each point's parent cluster, each cluster's parent (clusters are numbered
+        # parents before children, so one pass in id order finds every nearest selected ancestor)
+        pts = child < self.root
+        self.point_parent = np.empty(self.root, dtype=np.intp)
+        self.point_parent[child[pts]] = parent[pts]
+        self.parent_of = dict(zip(ct_child, ct_parent))
+
+
+def _bfs(children: dict, root: int) -> list:
+    out, level = [], [root]
+    while level:
+        out.extend(level)
+        nxt = []
+        for n in level:
+            if n in children:
+                nxt.extend(children[n])
+        level = nxt
+    return out
+
+
+def _traverse_upwards(child_lookup: dict, eps: float, leaf: int, root: int) -> int:
+    while True:  # hdbscan's _traverse_upwards_fast without a single cluster
+        parent = child_lookup[leaf][0]
+        if parent == root:
+            return leaf
+        lam = child_lookup[parent][1]
+        if (1.0 / lam if lam != 0.0 else float("inf")) > eps:
+            return parent
+        leaf = parent
+
+
+def _select_eom(tree: ClusterTree, eps: float) -> np.ndarray | None:
+    """``get_clusters(tree, stability, "eom", False, False, eps)[0]`` for eps != 0, from the tree's
+    cached :class:`_EOM`: the same epsilon search (its set, in its order) and the same labels (each
+    point takes its nearest selected ancestor, what hdbscan's union-find finds; noise where that is
+    the root). None where the tree is not one this handles (then get_clusters runs)."""
+    e = tree._eom
+    if e is None:
+        c = tree.condensed
+        if c.shape[0] == 0 or not (c["child_size"] > 1).any():
+            return None
+        root = int(c["parent"].min())
+        pts = c["child"][c["child"] < root]
+        if pts.size != root or np.unique(pts).size != root:  # every point once
+            return None
+        e = tree._eom = _EOM(tree)
+    selected_list, processed = [], set()
+    for leaf in set(e.eom):  # hdbscan's _epsilon_search_fast: the same set, iterated the same way
+        lam = e.child_lookup[leaf][1]
+        if (1.0 / lam if lam != 0.0 else float("inf")) < eps:
+            if leaf not in processed:
+                top = _traverse_upwards(e.child_lookup, eps, leaf, e.root)
+                selected_list.append(top)
+                for s in _bfs(e.children, top):
+                    if s != top:
+                        processed.add(s)
+        else:
+            selected_list.append(leaf)
+    selected = set(selected_list)
+    clusters = sorted(c for c in e.clusters if c in selected)
+    label_of = {c: i for i, c in enumerate(clusters)}
+    lab = {e.root: -1}
+    for c in sorted(e.parent_of):  # parents before children
+        lab[c] = label_of[c] if c in label_of else lab[e.parent_of[c]]
+    table = np.full(max(lab) - e.root + 1, -1, dtype=np.intp)
+    for c, v in lab.items():
+        table[c - e.root] = v
+    return table[e.point_parent - e.root]
