@@ -55,7 +55,8 @@ namespace {
 // bound), then with the rest of the row, of which only the few values under the current top are
 // inserted (four or eight at a time compared with AVX2; most blocks hold none). The top at the end
 // is the k-th smallest of the row. (The first versions took nth_element over the window, then over
-// the values not above its bound; its mispredicted branches cost more than the heap's few inserts.)
+// the values not above its bound; on long rows its mispredicted branches cost more than the heap's
+// inserts. Rows no longer than the window still take one nth_element, cheaper there.)
 inline double d2_col(const double* gj, const double* sq, double sj, int64_t i) {
     double t = -2.0 * gj[i];
     t = t + sq[i];
@@ -128,8 +129,9 @@ void fill_lower_rows(double* g, int64_t n, int64_t j0, int64_t j1) {
 // triangle is filled here, 32 rows at a time just before they are read (then Prim's loop reads the
 // whole matrix), instead of a separate pass over the matrix.
 void core_distances(double* g, const double* sq, int64_t n, int64_t k, double* c2, bool upper_only = false) {
+    constexpr double INF = std::numeric_limits<double>::infinity();
     const int64_t w = std::max<int64_t>(4 * k, 64);  // the window around j
-    std::vector<double> heap(k);
+    std::vector<double> heap(k), row(n <= 2 * w + 1 ? n : 0);
     double* h = heap.data();
     for (int64_t j = 0; j < n; ++j) {
         if (upper_only && j % 32 == 0) fill_lower_rows(g, n, j, std::min<int64_t>(n, j + 32));
@@ -137,6 +139,14 @@ void core_distances(double* g, const double* sq, int64_t n, int64_t k, double* c
         const double sj = sq[j];
         const int64_t lo = std::max<int64_t>(0, std::min<int64_t>(j - w, n - (2 * w + 1)));
         const int64_t hi = std::min<int64_t>(n, lo + 2 * w + 1);  // [lo, hi) holds j and >= k + 1 values
+        if (hi - lo == n) {  // a short row (the window is all of it): one nth_element is cheaper
+            for (int64_t i = 0; i < n; ++i) row[i] = d2_col(gj, sq, sj, i);  // vectorises
+            row[j] = INF;  // k <= n - 1 finite values remain
+            std::nth_element(row.begin(), row.begin() + (k - 1), row.end());
+            const double kth = row[k - 1];
+            c2[j] = kth > 0.0 ? kth : 0.0;
+            continue;
+        }
         // the first k values of the window (j skipped) make the heap, then the rest of it, then the row
         int64_t i = lo, m = 0;
         for (; m < k; ++i)
