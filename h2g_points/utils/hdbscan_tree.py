@@ -24,7 +24,11 @@ bit for bit, with less work: the same BLAS product ``X X^T`` and the same arithm
   ``label``.
 
 Both sort the edges with numpy's ``argsort`` as hdbscan does, so ties are broken as hdbscan breaks
-them. ``H2G_HDBSCAN_CORE=0`` in the environment forces the numpy path. Any other algorithm
+them. The stabilities (:func:`stability`) are hdbscan's ``compute_stability`` without its sort of
+the structured rows, and :func:`select` with ``"eom"`` and no single cluster runs hdbscan's
+``get_clusters`` logic on small per-tree lookups built once (the excess-of-mass clusters do not
+depend on epsilon), the same labels. A caller that has a superset's Gram matrix can pass a subset's
+rows and columns of it (``gram_matrix=``, :func:`submatrix`) where :func:`subset_gram_exact`. ``H2G_HDBSCAN_CORE=0`` in the environment forces the numpy path. Any other algorithm
 (``"best"``, ``"prims_kdtree"``, ...) runs ``hdbscan.HDBSCAN`` itself.
 
     tree = fit_tree(x, min_cluster_size=30, algorithm="generic")   # x: [S, D] float64
