@@ -55,8 +55,9 @@ def _demo_timings(report: Path) -> dict:
     return out
 
 
-def make_phone_scene(root: Path) -> Path:
-    """The ``phone`` job's scene under ``root`` (made once; a half-made one is made again)."""
+def make_phone_scene(root: Path, photos: int = PHONE["photos"], scale: float = PHONE["scale"]) -> Path:
+    """The ``phone`` job's scene under ``root``: ``photos`` of the tumbler's, scaled by ``scale``
+    (made once; a half-made one is made again)."""
     import cv2
     import pycolmap
 
@@ -70,14 +71,14 @@ def make_phone_scene(root: Path) -> Path:
         shutil.rmtree(tmp)
     (tmp / "images").mkdir(parents=True)
     rec = pycolmap.Reconstruction(str(TUMBLER / "sparse" / "0"))
-    f = PHONE["scale"]
+    f = scale
     for cam in rec.cameras.values():
         cam.rescale(round(cam.width * f), round(cam.height * f))
     for img in rec.images.values():
         for p in img.points2D:
             p.xy = p.xy * f
     names = sorted((img.name for img in rec.images.values()), key=lambda n: (len(n), n))
-    keep = [names[round(i * (len(names) - 1) / (PHONE["photos"] - 1))] for i in range(PHONE["photos"])]
+    keep = [names[round(i * (len(names) - 1) / max(1, photos - 1))] for i in range(photos)]
     for name in keep:
         im = cv2.imread(str(TUMBLER / "images" / name), cv2.IMREAD_COLOR)
         big = cv2.resize(im, None, fx=f, fy=f, interpolation=cv2.INTER_CUBIC)
