@@ -13,6 +13,9 @@ dataset's foreground masks (``--masks``, 255 = bricks and tools):
 - ``best_group_iou``: per level, the best over the exported groups of the IoU with the foreground
   mask averaged over all views (one group, the same in every view); the target is >= 0.90 at some
   level;
+- ``best_group_inside`` / ``best_group_outside``: that group's pixels inside the masks and outside
+  them, over all views, as fractions of the masks' pixels (what the IoU misses, and what it has
+  too much);
 - ``best_view_iou``: per level, the mean over views of the best group of each view (an upper bound:
   a different group may win in each view);
 - ``inside_groups``: per level, the groups that lie inside the foreground (at least 90 % of their
@@ -82,6 +85,9 @@ def measure(out_dir: Path, masks: Path, levels: int) -> dict:
     out = OutDir(out_dir)
     stems = sorted(p.name for p in out.renders_dir.iterdir() if p.is_dir())
     iou_sum: list[dict[int, float]] = [{} for _ in range(levels)]  # per group: sum over views
+    # per group, summed over views: its pixels inside the mask, outside it, and the masks' pixels
+    held: list[dict[int, list[float]]] = [{} for _ in range(levels)]
+    mask_px = 0.0
     best: list[list[float]] = [[] for _ in range(levels)]
     inside: list[list[int]] = [[] for _ in range(levels)]
     n_views = 0
@@ -95,6 +101,7 @@ def measure(out_dir: Path, masks: Path, levels: int) -> dict:
             continue
         n_views += 1
         area = float(mask.sum())
+        mask_px += area
         for k, lab in enumerate(labs):
             ids, sizes = np.unique(lab, return_counts=True)
             in_ids, in_counts = np.unique(lab[mask], return_counts=True)
@@ -106,6 +113,9 @@ def measure(out_dir: Path, masks: Path, levels: int) -> dict:
                 c = float(inter.get(g, 0))
                 iou = c / max(sz + area - c, 1.0)
                 iou_sum[k][g] = iou_sum[k].get(g, 0.0) + iou
+                h = held[k].setdefault(g, [0.0, 0.0])
+                h[0] += c
+                h[1] += sz - c
                 b = max(b, iou)
                 n_in += int(c >= 0.9 * sz and c >= 0.01 * area)
             best[k].append(b)
@@ -116,6 +126,9 @@ def measure(out_dir: Path, masks: Path, levels: int) -> dict:
         res["levels"][f"level_{k}"] = {
             "best_group_iou": float(iou_sum[k][g] / n_views) if g is not None else 0.0,
             "best_group": g,
+            # the best group's pixels inside the masks and outside them, over the masks' pixels
+            "best_group_inside": float(held[k][g][0] / mask_px) if g is not None else 0.0,
+            "best_group_outside": float(held[k][g][1] / mask_px) if g is not None else 0.0,
             "best_view_iou": float(np.mean(best[k])) if best[k] else 0.0,
             "inside_groups": float(np.mean(inside[k])) if inside[k] else 0.0,
         }
@@ -182,15 +195,18 @@ def markdown(doc: dict, command: str, picture_rel: str | None) -> str:
         "",
         f"{doc['views']} views; exported levels coarse to fine. Best group: the one exported group "
         "whose IoU with the foreground mask, averaged over all views, is highest (target >= 0.90 at "
-        "some level); best per view: each view's best group (an upper bound); inside: groups lying "
+        "some level); of the masks / outside them: that group's pixels inside the masks and outside them, "
+        "over all views, as fractions of the masks' pixels; best per view: each view's best group (an "
+        "upper bound); inside: groups lying "
         "inside the foreground (>= 90 % of their pixels) covering >= 1 % of it, per view.",
         "",
-        "| level | best group IoU | best per view | inside groups |",
-        "|---|---|---|---|",
+        "| level | best group IoU | best group: of the masks / outside them | best per view | inside groups |",
+        "|---|---|---|---|---|",
     ]
     for k, v in doc["levels"].items():
         lines.append(
-            f"| {k} | {v['best_group_iou']:.3f} | {v['best_view_iou']:.3f} | {v['inside_groups']:.1f} |"
+            f"| {k} | {v['best_group_iou']:.3f} | {v['best_group_inside']:.3f} / {v['best_group_outside']:.3f} | "
+            f"{v['best_view_iou']:.3f} | {v['inside_groups']:.1f} |"
         )
     if picture_rel:
         lines += ["", f"![three views at every level]({picture_rel})"]
