@@ -71,21 +71,20 @@ def make_phone_scene(root: Path, photos: int = PHONE["photos"], scale: float = P
         shutil.rmtree(tmp)
     (tmp / "images").mkdir(parents=True)
     rec = pycolmap.Reconstruction(str(TUMBLER / "sparse" / "0"))
-    f = scale
     for cam in rec.cameras.values():
-        cam.rescale(round(cam.width * f), round(cam.height * f))
+        cam.rescale(round(cam.width * scale), round(cam.height * scale))
     for img in rec.images.values():
         for p in img.points2D:
-            p.xy = p.xy * f
+            p.xy = p.xy * scale
     names = sorted((img.name for img in rec.images.values()), key=lambda n: (len(n), n))
     keep = [names[round(i * (len(names) - 1) / max(1, photos - 1))] for i in range(photos)]
     for name in keep:
         im = cv2.imread(str(TUMBLER / "images" / name), cv2.IMREAD_COLOR)
-        big = cv2.resize(im, None, fx=f, fy=f, interpolation=cv2.INTER_CUBIC)
+        big = cv2.resize(im, None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC)
         cv2.imwrite(str(tmp / "images" / name), big, [cv2.IMWRITE_JPEG_QUALITY, 95])
     (tmp / "sparse" / "0").mkdir(parents=True)
     rec.write(str(tmp / "sparse" / "0"))
-    (tmp / "done").write_text(f"{len(keep)} photos of {TUMBLER}, scaled {f}x\n")
+    (tmp / "done").write_text(f"{len(keep)} photos of {TUMBLER}, scaled {scale}x\n")
     tmp.rename(scene)
     return scene
 

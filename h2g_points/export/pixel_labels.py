@@ -56,7 +56,7 @@ def vote_labels(
         raise InputError(f"vote_labels: method expected 'auto' or 'numpy', got {method!r}")
     ids = np.asarray(ids)
     weights = np.asarray(weights)
-    if not np.issubdtype(weights.dtype, np.floating) or weights.dtype not in (np.float32, np.float64):
+    if weights.dtype not in (np.float32, np.float64):  # the core takes these two
         weights = weights.astype(np.float64)
     labels = np.asarray(labels)
     if ids.shape != weights.shape:
