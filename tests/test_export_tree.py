@@ -95,10 +95,10 @@ def test_condense_drops_small_sides_and_unpersistent_clusters():
     assert flat.num_nodes == 4 and all(p == 0 for p in flat.parent[1:])
 
 
-def _chain_tree():
-    """root 0 -> {1, 2}; 1 -> {3, 4}; six splats."""
+def _chain_tree(leaf=(3, 3, 4, 4, 2, 2)):
+    """root 0 -> {1, 2}; 1 -> {3, 4}; six splats (by default)."""
     parent = np.array([-1, 0, 0, 1, 1], np.int32)
-    leaf = np.array([3, 3, 4, 4, 2, 2], np.int32)
+    leaf = np.array(leaf, np.int32)
     children = [[1, 2], [3, 4], [], [], []]
     tree = GroupTree(
         parent=parent,
@@ -147,6 +147,31 @@ def test_levels_follow_what_the_views_hold_together():
     assert np.flatnonzero(cuts[0]).tolist() == [1, 2] and np.flatnonzero(cuts[1]).tolist() == [1, 2]
     labels = labels_from_cuts(tree, cuts)
     np.testing.assert_array_equal(labels[:, 0], [1, 1, 1, 1, 2, 2])
+
+
+def test_level_scope_looks_past_a_split_that_peels_a_small_piece_off():
+    # the table (node 3, six splats) and the bricks (node 4, three) lie in two 2D trees; the tree's
+    # first split peels one more table splat (node 2) off both
+    tree = _chain_tree([3, 3, 3, 3, 3, 3, 4, 4, 4, 2])
+    forests = {0: (np.array([-1, -1]), 2)}
+    pairs = {
+        "view": np.zeros(10, np.int32),
+        "splat": np.arange(10, dtype=np.int32),
+        "leaf": np.array([0] * 6 + [1] * 3 + [0], np.int32),
+        "weight": np.ones(10, np.float32),
+    }
+    own = together_scores(tree, pairs, forests, 2)
+    assert own[0, 0] == pytest.approx(6 / 9) and own[1, 0] == 0.0  # piece x (table + bricks); table x bricks
+    # 'children': the root stays whole at level 0 (table and bricks one group)
+    assert np.flatnonzero(together_cuts(tree, own, 0.5)[0]).tolist() == [0]
+    # 'subtree': the root's pairs are mostly table x bricks (apart): 6 of 9 + 18 -> 0.22
+    sub = together_scores(tree, pairs, forests, 2, scope="subtree")
+    assert sub[0, 0] == pytest.approx(6 / 27) and sub[1, 0] == 0.0
+    assert np.flatnonzero(together_cuts(tree, sub, 0.5)[0]).tolist() == [2, 3, 4]
+    both = together_scores(tree, pairs, forests, 2, scope="both")
+    np.testing.assert_allclose(both, np.fmin(own, sub))
+    with pytest.raises(ValueError, match="scope"):
+        together_scores(tree, pairs, forests, 2, scope="all")
 
 
 def test_propagation_takes_the_neighbours_group_and_stops_at_the_radius():

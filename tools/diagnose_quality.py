@@ -105,6 +105,9 @@ EXPORT_VARIANTS = {
     "levels by eps": ["export.level_rule=eps"],
     "no propagation": ["export.min_weight=0"],
     "together 0.3": ["export.level_together=0.3"],
+    "levels by children": ["export.level_scope=children"],
+    "levels by subtree": ["export.level_scope=subtree"],
+    "levels by both": ["export.level_scope=both"],
     "before (table, HDBSCAN, eps)": [
         "export.features=table",
         "export.tree=hdbscan",
@@ -350,10 +353,16 @@ def main() -> int:
     ap.add_argument("--eval", action="store_true", help="also evaluate every run (3D Completeness)")
     ap.add_argument(
         "--export-variants",
-        action="store_true",
-        help="also re-export every run with the export's alternatives (features, tree, level rule, propagation)",
+        nargs="*",
+        default=None,
+        metavar="NAME",
+        help="also re-export every run with the export's alternatives (features, tree, level rule, propagation); "
+        f"names pick some of them (default all: {', '.join(EXPORT_VARIANTS)})",
     )
     args = ap.parse_args()
+    unknown = sorted(set(args.export_variants or ()) - set(EXPORT_VARIANTS))
+    if unknown:
+        ap.error(f"--export-variants: unknown {unknown}; expected some of {list(EXPORT_VARIANTS)}")
     os.environ.setdefault("H2G_PROGRESS", "0")
     if args.compare:
         return compare(args)
@@ -377,8 +386,9 @@ def main() -> int:
                 r = diagnose(scene, work, out, cfg)
                 r["roots"] = root_consistency(Path(scene), WorkDir(work).supervision_dir)
                 results.setdefault((preset, prop), []).append(r)
-                if args.export_variants:
-                    for name, sets in EXPORT_VARIANTS.items():
+                if args.export_variants is not None:
+                    for name in args.export_variants or EXPORT_VARIANTS:
+                        sets = EXPORT_VARIANTS[name]
                         log(f"[{preset} s{seed} {prop}] export variant: {name}")
                         chain = export_variant(Path(scene), Path(work), Path(out), cfg, name, sets)
                         variants.setdefault((preset, prop), {}).setdefault(name, []).append(chain)

@@ -59,6 +59,12 @@ class ExportConfig:
     """Rule 'supervision': the fraction of pixel pairs across a group's children that the 2D forests
     must hold together at a level for the group to stay whole there (0.3 / 0.5 / 0.7 on the
     synthetic tabletop: docs/METHOD.md)."""
+    level_scope: Literal["children", "subtree", "both"] = "both"
+    """Rule 'supervision': which pixel pairs of a group decide whether it stays whole: 'children'
+    (those across its two children), 'subtree' (those across the children of it or of any group
+    below it) or 'both' (the default: the smaller fraction of the two, so a group also comes apart
+    when a split below a small peeled-off piece separates what the views keep apart).
+    :func:`h2g_points.export.levels.together_scores`; measured in docs/METHOD.md section 4."""
     level_eps: list[float] = field(default_factory=list)
     """Rule 'eps': the lowest epsilon of each level's band, one per level, coarse to fine ([]: automatic)."""
     eps_coarse: list[float] = field(default_factory=lambda: list(EPS_COARSE))

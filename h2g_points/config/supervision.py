@@ -142,14 +142,14 @@ class SupervisionConfig:
     0.725 / 0.749 against 0.716 / 0.726, the best exported group of any level 0.631 / 0.686 against
     0.627 / 0.682, more groups per level on the tabletop; the tumbler with its lid becomes one group,
     DTU's coarse foreground group goes from 0.930 to 0.901 IoU."""
-    geometry_border_reach: float = 2.0
+    geometry_border_reach: float = 0.0
     """3D clusters: a sparse splat (one that ``geometry_dense`` leaves out) off every surface joins
     the segments of its nearest densely sampled splat when that splat lies within this many of the
     dense splat's spacings, as DBSCAN's border points join a cluster without linking two; segments
     standing on a surface that bounds the scene take none (the sparse splats around them are the
-    room's). 0: none join. On DTU scan37 the border is a halo of white table around the bricks, but
-    without it the exported coarse level lost the foreground (0.853 at 2, 0.862 at 1, 0.522 at 0:
-    docs/METHOD.md section 2)."""
+    room's). 0 (the default): none join. On DTU scan37 the border is a halo of white table around
+    the bricks: with the export's default ``level_scope: both`` the coarse foreground group reaches
+    0.899 at 0 and 0.853 at 2 (docs/METHOD.md section 2); the synthetic scenes do not change."""
     geometry_plane_tol: float = 1.0
     """Support planes: inlier distance in spacings."""
     geometry_plane_min_frac: float = 0.02

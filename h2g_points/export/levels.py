@@ -17,6 +17,13 @@ level k (:func:`together_scores`). The cut for level k is found top-down from th
 otherwise its children are examined (:func:`together_cuts`). Cuts are nested by construction, and a
 splat's label at level k is the group of the cut on its branch.
 
+Which pairs make a group's togetherness (``export.level_scope``): those across its children
+('children'), those across the children of it and of every group below it ('subtree'), or the
+smaller of the two fractions ('both', the default). A linkage tree often peels a small piece off
+first (a little of the table, then the rest: the table with the bricks on it); under 'children' the
+piece's pairs, mostly together with the rest, keep the group whole although the split below it
+separates what the views keep apart.
+
 The rule reads the method's own input, never the ground truth: the named levels follow what the 2D
 trees group together, whatever distances the features put between the groups. ``docs/METHOD.md``
 has it measured against the rule 'eps' (cuts by the height of the splits).
@@ -27,6 +34,9 @@ from __future__ import annotations
 import numpy as np
 
 from h2g_points.export.hierarchy import GroupTree
+
+SCOPES = ("children", "subtree", "both")
+"""Which pixel pairs of a group :func:`together_scores` reads (``export.level_scope``)."""
 
 
 def path_level(depth: int, length: int, levels: int) -> float:
@@ -71,10 +81,37 @@ def _together(parents: np.ndarray, n_leaves: int, levels: int) -> np.ndarray:
     return out
 
 
-def together_scores(tree: GroupTree, pairs: dict, forests: dict, levels: int) -> np.ndarray:
-    """float [M, levels]: for every group with children, the weighted fraction of pixel pairs across
-    two of its children that the views' forests hold together at each level (NaN without children or
-    without any such pair)."""
+def together_scores(
+    tree: GroupTree, pairs: dict, forests: dict, levels: int, scope: str = "children"
+) -> np.ndarray:
+    """float [M, levels]: for every group with children, the weighted fraction of pixel pairs that
+    the views' forests hold together at each level (NaN without children or without any such pair).
+
+    ``scope`` says which pairs: 'children', those across two of the group's children; 'subtree',
+    those across two children of the group or of any group below it (every pair of the group's
+    pixels that its tree separates somewhere); 'both', the smaller of the two fractions. Under
+    'children' a group whose split peels a small piece off (a little of the table) stays whole even
+    when a split below it separates what the views keep apart (the bricks from the table).
+    """
+    if scope not in SCOPES:
+        raise ValueError(f"scope: expected one of {SCOPES}, got {scope!r}")
+    num, den = _together_counts(tree, pairs, forests, levels)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        own = np.where(den[:, None] > 0, num / den[:, None], np.nan)
+        if scope == "children":
+            return own
+        snum, sden = num.copy(), den.copy()
+        for n in np.argsort(tree.depth, kind="stable")[::-1]:
+            if tree.parent[n] >= 0:
+                snum[tree.parent[n]] += snum[n]
+                sden[tree.parent[n]] += sden[n]
+        sub = np.where(sden[:, None] > 0, snum / sden[:, None], np.nan)
+    return sub if scope == "subtree" else np.fmin(own, sub)
+
+
+def _together_counts(tree: GroupTree, pairs: dict, forests: dict, levels: int):
+    """(num [M, levels], den [M]): per group, the weight of the pixel pairs across two of its
+    children that the views hold together at each level, and of all such pairs."""
     m = tree.num_nodes
     par = tree.parent
     order = np.argsort(tree.depth)[::-1]
@@ -109,8 +146,7 @@ def together_scores(tree: GroupTree, pairs: dict, forests: dict, levels: int) ->
                 t = tog[k]
                 num[n, k] += tot @ t @ tot - np.einsum("cl,lm,cm->", xs, t, xs)
             den[n] += cross
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(den[:, None] > 0, num / den[:, None], np.nan)
+    return num, den
 
 
 def together_cuts(tree: GroupTree, scores: np.ndarray, threshold: float = 0.5) -> list[np.ndarray]:

@@ -280,7 +280,7 @@ def _export_work(work, out, cfg, stages: list) -> ExportResult:
     if rule == "supervision":
         forests = _forests(w, feats.pair_views) if feats.pairs is not None else None
         if forests:
-            scores = together_scores(tree, feats.pairs, forests, ecfg.levels)
+            scores = together_scores(tree, feats.pairs, forests, ecfg.levels, ecfg.level_scope)
             cuts = together_cuts(tree, scores, ecfg.level_together)
         else:
             note(

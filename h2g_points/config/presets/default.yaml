@@ -45,7 +45,7 @@ supervision:
   geometry_descriptor_weight: 1.0
   geometry_radii: [1.5, 2.0, 3.0]
   geometry_dense: 4.0
-  geometry_border_reach: 2.0
+  geometry_border_reach: 0.0
   geometry_plane_tol: 1.0
   geometry_plane_min_frac: 0.02
   geometry_inner_min_frac: 0.15
@@ -94,6 +94,7 @@ export:
   level_names: [coarse, medium, fine]
   level_rule: supervision
   level_together: 0.5
+  level_scope: both
   level_eps: []
   eps_coarse: [4.0, 3.0, 2.0, 1.5, 1.0, 0.75]
   eps_schedule: [0.5, 0.45, 0.4, 0.35, 0.3, 0.25, 0.2, 0.175, 0.15, 0.125, 0.1, 0.09, 0.08, 0.07, 0.06,
