@@ -43,11 +43,18 @@ int resolve_threads(int threads) {
 #endif
 }
 
-// 64-byte vectors of the GCC/Clang vector extensions (AVX-512, AVX2 or SSE as the build allows)
+// vectors of the GCC/Clang vector extensions as wide as the build's registers: 64 bytes with AVX-512,
+// 32 otherwise (a vector wider than the registers is lowered through the stack, and the filter's
+// accumulators no longer stay in registers: 10-20x slower on an AVX2 machine)
+#if defined(__AVX512F__)
+constexpr int kVecBytes = 64;
+#else
+constexpr int kVecBytes = 32;
+#endif
 template <typename T>
 struct Vec {
-    typedef T V __attribute__((vector_size(64)));
-    static constexpr int L = 64 / sizeof(T);
+    typedef T V __attribute__((vector_size(kVecBytes)));
+    static constexpr int L = kVecBytes / int(sizeof(T));
     static V load(const T* p) {
         V v;
         std::memcpy(&v, p, sizeof(V));
