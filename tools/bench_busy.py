@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import shutil
 import subprocess
 import sys
@@ -106,7 +107,7 @@ def main() -> int:
     result["goal"] = GOAL
     print(json.dumps(result, indent=1))
     if not args.no_write:
-        cmd = "python -m tools.bench_busy " + " ".join(sys.argv[1:])
+        cmd = "python -m tools.bench_busy " + shlex.join(sys.argv[1:])
         md = [
             "## A busy machine: every stage quiet and next to one busy process",
             "",

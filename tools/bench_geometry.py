@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -117,7 +118,7 @@ def main() -> int:
     if args.write:
         from tools.benchmarks_md import machine_line, update_section
 
-        command = "python -m tools.bench_geometry " + " ".join(sys.argv[1:])
+        command = "python -m tools.bench_geometry " + shlex.join(sys.argv[1:])
         w, h = doc["image_size"]
         md = [
             "## Supervision with geometry: speed",

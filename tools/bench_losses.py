@@ -15,6 +15,7 @@ import argparse
 import dataclasses
 import json
 import os
+import shlex
 import statistics
 import sys
 import time
@@ -151,7 +152,7 @@ def main() -> int:
     }
     print(json.dumps(result, indent=2))
     if not args.no_write:
-        cmd = "python -m tools.bench_losses " + " ".join(sys.argv[1:])
+        cmd = "python -m tools.bench_losses " + shlex.join(sys.argv[1:])
         lines = [
             "## Hierarchy loss (`hierarchy_loss`)",
             "",

@@ -29,6 +29,7 @@ import argparse
 import json
 import os
 import re
+import shlex
 import shutil
 import subprocess
 import sys
@@ -183,7 +184,7 @@ def main() -> int:
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     print(json.dumps({"rows": rows}, indent=1))
     if not args.no_write:
-        cmd = "python -m tools.bench_pipeline " + " ".join(sys.argv[1:])
+        cmd = "python -m tools.bench_pipeline " + shlex.join(sys.argv[1:])
         phone = [r for r in rows if r["job"] == "phone"]
         others = [r for r in rows if r["job"] != "phone"]
         if others:

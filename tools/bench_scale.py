@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import shutil
 import subprocess
 import sys
@@ -174,7 +175,7 @@ def main() -> int:
             print(json.dumps(cases[-1]), file=sys.stderr, flush=True)
     print(json.dumps({"setup": setup, "cases": cases}, indent=1))
     if not args.no_write:
-        cmd = ("python -m tools.bench_scale " + " ".join(sys.argv[1:])).strip()
+        cmd = ("python -m tools.bench_scale " + shlex.join(sys.argv[1:])).strip()
         update_section("scale", _markdown(cases, setup, cmd, args))
     return 0
 

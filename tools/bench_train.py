@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import statistics
 import subprocess
 import sys
@@ -228,7 +229,7 @@ def main() -> int:
         args.threads = args.threads[0]
         print(json.dumps(worker(args)))
         return 0
-    command = "python -m tools.bench_train " + " ".join(sys.argv[1:])
+    command = "python -m tools.bench_train " + shlex.join(sys.argv[1:])
     records = []
     for name, (scene, work) in prepare(Path(args.root), args.scenes).items():
         splats = work / "colour" / "splats.npz"

@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import shutil
 import sys
 import time
@@ -266,7 +267,7 @@ def main() -> int:
     if args.write:
         from tools.benchmarks_md import update_section
 
-        command = "python -m tools.benchmark_dtu " + " ".join(sys.argv[1:])
+        command = "python -m tools.benchmark_dtu " + shlex.join(sys.argv[1:])
         update_section("dtu", markdown(doc, command, rel))
     return 0
 

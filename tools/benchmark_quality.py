@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import shutil
 import sys
 import time
@@ -461,7 +462,7 @@ def main() -> int:
     if not args.no_write:
         from tools.benchmarks_md import machine_line, update_section
 
-        cmd = "python -m tools.benchmark_quality " + " ".join(sys.argv[1:])
+        cmd = "python -m tools.benchmark_quality " + shlex.join(sys.argv[1:])
         md = [
             "## Quality on synthetic scenes (method, ablations, Euclidean variant, 2D reference)",
             "",

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import shutil
 import sys
 import time
@@ -264,7 +265,7 @@ def compare(args) -> int:
 def markdown(results: dict, args, seconds: float, variants: dict | None = None) -> str:
     from tools.benchmarks_md import machine_line
 
-    cmd = getattr(args, "command", None) or "python -m tools.diagnose_quality " + " ".join(sys.argv[1:])
+    cmd = getattr(args, "command", None) or "python -m tools.diagnose_quality " + shlex.join(sys.argv[1:])
     lines = [
         "## Quality chain: what each step keeps of the 2D supervision",
         "",
@@ -395,7 +396,7 @@ def main() -> int:
     doc = {"|".join(k): v for k, v in results.items()}
     doc["export_variants"] = {"|".join(k): v for k, v in variants.items()}
     doc["seconds"] = time.perf_counter() - t0
-    doc["command"] = "python -m tools.diagnose_quality " + " ".join(sys.argv[1:])
+    doc["command"] = "python -m tools.diagnose_quality " + shlex.join(sys.argv[1:])
     doc["date"] = time.strftime("%Y-%m-%d")
     print(json.dumps(doc, indent=1))
     for (preset, prop), rs in results.items():

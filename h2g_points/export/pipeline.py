@@ -62,7 +62,8 @@ LEVEL_RULES["supervision"] = (
     "supervision: top-down from level k-1's cut, a group stays whole at level k of L when the training "
     "views' 2D forests hold its children's pixels together (lowest common ancestor at relative depth "
     ">= k/(L-1): level 0 the same tree, level L-1 the same leaf) for at least export.level_together "
-    "of the pixel pairs across two children; h2g_points.export.levels"
+    "of the pixel pairs across two children (export.level_scope 'children'), across two children of it "
+    "or of any group below it ('subtree'), or both ('both'); h2g_points.export.levels"
 )
 LABEL_MAP_RULE = "render label maps (uint16 PNG): value = node id + 1, 0 = none"
 
