@@ -172,6 +172,9 @@ def test_level_scope_looks_past_a_split_that_peels_a_small_piece_off():
     np.testing.assert_allclose(both, np.fmin(own, sub))
     with pytest.raises(ValueError, match="scope"):
         together_scores(tree, pairs, forests, 2, scope="all")
+    # the default reads both: the bricks come apart from the table at level 0
+    default = together_scores(tree, pairs, forests, 2, scope=ExportConfig().level_scope)
+    assert np.flatnonzero(together_cuts(tree, default, 0.5)[0]).tolist() == [2, 3, 4]
 
 
 def test_propagation_takes_the_neighbours_group_and_stops_at_the_radius():
