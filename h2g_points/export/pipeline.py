@@ -330,8 +330,9 @@ def _export_work(work, out, cfg, stages: list) -> ExportResult:
                 f"content_id {cid}",
             ],
         )
-    atomic_savez(
+    atomic_savez(  # uncompressed: [N, D] float features shrink by 8% in 1 s (tumbler)
         st.features,
+        compressed=False,
         tangent=tangent,
         labels=labels,
         leaf=tree.leaf,

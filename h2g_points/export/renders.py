@@ -11,6 +11,7 @@ pixels without a label get 0.
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -123,19 +124,31 @@ def render_levels(out: str | os.PathLike, cfg=None, views: str = "all") -> list[
         labels = exported.labels[index]
     else:
         labels = exported.labels
+
+    def write_view(view, maps: np.ndarray) -> None:
+        image = view.image
+        for k in range(maps.shape[0]):
+            atomic_write_image(stage.label(view.stem, k), maps[k])
+            atomic_write_image(
+                stage.overlay(view.stem, k), overlay(image, maps[k], cfg.export.overlay_opacity)
+            )
+        stage.done(view.stem)
+
     stage = RendersStage(o)  # OUT/.renders.new-<pid>.tmp, swapped in for OUT/renders at the end
     try:
         for stem, files in kept.items():
             stage.reuse(stem, files)
-        for view in progress(todo, desc="render-levels"):
-            maps = render_view_levels(splats, labels, view, cfg.export)
-            image = view.image
-            for k in range(maps.shape[0]):
-                atomic_write_image(stage.label(view.stem, k), maps[k])
-                atomic_write_image(
-                    stage.overlay(view.stem, k), overlay(image, maps[k], cfg.export.overlay_opacity)
-                )
-            stage.done(view.stem)
+        # a view's PNGs are encoded (OpenCV releases the GIL) while the next view renders; one view
+        # in flight at a time, so memory stays that of two views' label maps
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            pending = None
+            for view in progress(todo, desc="render-levels"):
+                maps = render_view_levels(splats, labels, view, cfg.export)
+                if pending is not None:
+                    pending.result()
+                pending = pool.submit(write_view, view, maps)
+            if pending is not None:
+                pending.result()
         stage.commit(fp)
     finally:
         stage.discard()

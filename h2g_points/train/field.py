@@ -206,7 +206,8 @@ class GroupingField(nn.Module):
             arrays["pair_leaf"] = lifted.pair_leaf
             arrays["pair_weight"] = lifted.pair_weight
         arrays.update(extra)
-        return atomic_savez(path, **arrays)
+        # float features barely compress (20%), and zlib took 3 s of the tumbler's grouping stage
+        return atomic_savez(path, compressed=False, **arrays)
 
     @staticmethod
     def load_features(path: str | os.PathLike, table: bool = False) -> GroupingField:
