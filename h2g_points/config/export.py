@@ -56,9 +56,9 @@ class ExportConfig:
     supervision pairs in features.npz (features trained before they were written), 'supervision'
     falls back to 'eps' and says so."""
     level_together: float = 0.5
-    """Rule 'supervision': the fraction of pixel pairs across a group's children that the 2D forests
-    must hold together at a level for the group to stay whole there (0.3 / 0.5 / 0.7 on the
-    synthetic tabletop: docs/METHOD.md)."""
+    """Rule 'supervision': the fraction of a group's pixel pairs (those ``level_scope`` names) that the
+    2D forests must hold together at a level for the group to stay whole there (0.3 / 0.5 / 0.7 on
+    the synthetic tabletop: docs/METHOD.md)."""
     level_scope: Literal["children", "subtree", "both"] = "both"
     """Rule 'supervision': which pixel pairs of a group decide whether it stays whole: 'children'
     (those across its two children), 'subtree' (those across the children of it or of any group
