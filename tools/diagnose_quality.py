@@ -106,6 +106,7 @@ EXPORT_VARIANTS = {
     "levels by eps": ["export.level_rule=eps"],
     "no propagation": ["export.min_weight=0"],
     "together 0.3": ["export.level_together=0.3"],
+    "together 0.7": ["export.level_together=0.7"],
     "levels by children": ["export.level_scope=children"],
     "levels by subtree": ["export.level_scope=subtree"],
     "levels by both": ["export.level_scope=both"],
