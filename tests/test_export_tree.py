@@ -160,7 +160,7 @@ def test_level_scope_looks_past_a_split_that_peels_a_small_piece_off():
         "leaf": np.array([0] * 6 + [1] * 3 + [0], np.int32),
         "weight": np.ones(10, np.float32),
     }
-    own = together_scores(tree, pairs, forests, 2)
+    own = together_scores(tree, pairs, forests, 2, scope="children")
     assert own[0, 0] == pytest.approx(6 / 9) and own[1, 0] == 0.0  # piece x (table + bricks); table x bricks
     # 'children': the root stays whole at level 0 (table and bricks one group)
     assert np.flatnonzero(together_cuts(tree, own, 0.5)[0]).tolist() == [0]
@@ -172,8 +172,10 @@ def test_level_scope_looks_past_a_split_that_peels_a_small_piece_off():
     np.testing.assert_allclose(both, np.fmin(own, sub))
     with pytest.raises(ValueError, match="scope"):
         together_scores(tree, pairs, forests, 2, scope="all")
-    # the default reads both: the bricks come apart from the table at level 0
-    default = together_scores(tree, pairs, forests, 2, scope=ExportConfig().level_scope)
+    # the default (of the function and of the config) reads both: the bricks come apart at level 0
+    assert ExportConfig().level_scope == "both"
+    default = together_scores(tree, pairs, forests, 2)
+    np.testing.assert_array_equal(default, both)
     assert np.flatnonzero(together_cuts(tree, default, 0.5)[0]).tolist() == [2, 3, 4]
 
 

@@ -82,16 +82,17 @@ def _together(parents: np.ndarray, n_leaves: int, levels: int) -> np.ndarray:
 
 
 def together_scores(
-    tree: GroupTree, pairs: dict, forests: dict, levels: int, scope: str = "children"
+    tree: GroupTree, pairs: dict, forests: dict, levels: int, scope: str = "both"
 ) -> np.ndarray:
     """float [M, levels]: for every group with children, the weighted fraction of pixel pairs that
     the views' forests hold together at each level (NaN without children or without any such pair).
 
     ``scope`` says which pairs: 'children', those across two of the group's children; 'subtree',
     those across two children of the group or of any group below it (every pair of the group's
-    pixels that its tree separates somewhere); 'both', the smaller of the two fractions. Under
-    'children' a group whose split peels a small piece off (a little of the table) stays whole even
-    when a split below it separates what the views keep apart (the bricks from the table).
+    pixels that its tree separates somewhere); 'both' (the default, as ``export.level_scope``), the
+    smaller of the two fractions. Under 'children' a group whose split peels a small piece off (a
+    little of the table) stays whole even when a split below it separates what the views keep apart
+    (the bricks from the table).
     """
     if scope not in SCOPES:
         raise ValueError(f"scope: expected one of {SCOPES}, got {scope!r}")
