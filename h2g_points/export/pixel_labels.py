@@ -15,30 +15,16 @@ in contributor order in the core: they can differ only where two labels' sums ag
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import torch
 
 from h2g_points.errors import InputError
-
-_CORE: object | None = None
-_TRIED = False
+from h2g_points.utils.native import optional_core
 
 
 def _core():
     """The compiled vote (None when not built, or with ``H2G_EXPORT_CORE=0``)."""
-    global _CORE, _TRIED
-    if os.environ.get("H2G_EXPORT_CORE", "1") == "0":
-        return None
-    if not _TRIED:
-        _TRIED = True
-        try:
-            from h2g_points.export import _export_core
-        except ImportError:
-            _export_core = None
-        _CORE = _export_core
-    return _CORE
+    return optional_core("h2g_points.export._export_core", "H2G_EXPORT_CORE")
 
 
 def vote_labels(

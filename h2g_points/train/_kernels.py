@@ -8,27 +8,14 @@ same values more slowly. ``H2G_GROUPING_CORE=0`` in the environment forces the t
 
 from __future__ import annotations
 
-import os
-
 import torch
 
-_CORE: object | None = None
-_TRIED = False
+from h2g_points.utils.native import optional_core
 
 
 def core():
     """The compiled module, or None when it is not built (or disabled by ``H2G_GROUPING_CORE=0``)."""
-    global _CORE, _TRIED
-    if os.environ.get("H2G_GROUPING_CORE", "1") == "0":
-        return None
-    if not _TRIED:
-        _TRIED = True
-        try:
-            from h2g_points.train import _grouping_core
-        except ImportError:
-            _grouping_core = None
-        _CORE = _grouping_core
-    return _CORE
+    return optional_core("h2g_points.train._grouping_core", "H2G_GROUPING_CORE")
 
 
 def core_available() -> bool:

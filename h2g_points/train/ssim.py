@@ -11,29 +11,16 @@ in the environment forces the torch path. The two agree to float rounding (tests
 
 from __future__ import annotations
 
-import os
-
 import torch
 import torch.nn.functional as F
 
-C1, C2 = 0.01**2, 0.03**2
+from h2g_points.utils.native import optional_core
 
-_CORE: object | None = None
-_TRIED = False
+C1, C2 = 0.01**2, 0.03**2
 
 
 def _core():
-    global _CORE, _TRIED
-    if os.environ.get("H2G_COLOUR_CORE", "1") == "0":
-        return None
-    if not _TRIED:
-        _TRIED = True
-        try:
-            from h2g_points.train import _colour_core
-        except ImportError:
-            _colour_core = None
-        _CORE = _colour_core
-    return _CORE
+    return optional_core("h2g_points.train._colour_core", "H2G_COLOUR_CORE")
 
 
 def core_available() -> bool:

@@ -28,8 +28,9 @@ them. The stabilities (:func:`stability`) are hdbscan's ``compute_stability`` wi
 the structured rows, and :func:`select` with ``"eom"`` and no single cluster runs hdbscan's
 ``get_clusters`` logic on small per-tree lookups built once (the excess-of-mass clusters do not
 depend on epsilon), the same labels. A caller that has a superset's Gram matrix can pass a subset's
-rows and columns of it (``gram_matrix=``, :func:`submatrix`) where :func:`subset_gram_exact`. ``H2G_HDBSCAN_CORE=0`` in the environment forces the numpy path. Any other algorithm
-(``"best"``, ``"prims_kdtree"``, ...) runs ``hdbscan.HDBSCAN`` itself.
+rows and columns of it (``gram_matrix=``, :func:`submatrix`) where :func:`subset_gram_exact`.
+``H2G_HDBSCAN_CORE=0`` in the environment forces the numpy path. Any other algorithm (``"best"``,
+``"prims_kdtree"``, ...) runs ``hdbscan.HDBSCAN`` itself.
 
     tree = fit_tree(x, min_cluster_size=30, algorithm="generic")   # x: [S, D] float64
     labels = select(tree, eps=0.1)                                  # int [S], -1 = noise
@@ -43,23 +44,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-_CORE: object | None = None
-_TRIED = False
+from h2g_points.utils.native import optional_core
 
 
 def native_core():
     """The compiled module, or None when it is not built (or disabled by ``H2G_HDBSCAN_CORE=0``)."""
-    global _CORE, _TRIED
-    if os.environ.get("H2G_HDBSCAN_CORE", "1") == "0":
-        return None
-    if not _TRIED:
-        _TRIED = True
-        try:
-            from h2g_points.utils import _hdbscan_core
-        except ImportError:
-            _hdbscan_core = None
-        _CORE = _hdbscan_core
-    return _CORE
+    return optional_core("h2g_points.utils._hdbscan_core", "H2G_HDBSCAN_CORE")
 
 
 @dataclass
