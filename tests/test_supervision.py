@@ -291,6 +291,36 @@ def test_config_validation_names_the_key():
         load_config(overrides=["supervision.builtin_strategies=[colour]"])
 
 
+def test_tree_mode_auto_keeps_the_nesting_of_given_masks_only():
+    from h2g_points.config import load_config
+    from h2g_points.supervision.pipeline import image_settings
+
+    assert load_config().supervision.tree_mode == "auto"
+    pairs = (("builtin", "spectral"), ("sam", "spectral"), ("folder", "containment"), ("oracle", "containment"))
+    for source, mode in pairs:
+        assert SupervisionConfig(proposals=source).resolved_tree_mode() == mode
+        assert SupervisionConfig(proposals=source, tree_mode="spectral").resolved_tree_mode() == "spectral"
+        assert SupervisionConfig(proposals=source, tree_mode="containment").resolved_tree_mode() == "containment"
+
+    # 'auto' caches as the mode it runs: a work folder supervised with builtin proposals under the
+    # old default 'spectral' keeps its cache, an explicit 'containment' does not share it
+    class View:
+        name, width, height, path = "v.png", 4, 3, None
+
+    def key(**kw):
+        return image_settings(SupervisionConfig(**kw), View(), None)["supervision"]["tree_mode"]
+
+    assert key() == key(tree_mode="spectral") == "spectral"
+    assert key(tree_mode="containment") == "containment"
+    # and the image's forest is the one of the resolved mode
+    img, _ = tabletop()
+    auto = supervise_image(img, SupervisionConfig())
+    spec = supervise_image(img, SupervisionConfig(tree_mode="spectral"))
+    cont = supervise_image(img, SupervisionConfig(tree_mode="containment"))
+    assert np.array_equal(auto.parents, spec.parents)
+    assert not np.array_equal(cont.parents, spec.parents)
+
+
 def test_tumbler_photo_gives_a_useful_hierarchy(tumbler_dir):
     img = cv2.imread(str(tumbler_dir / "images" / "1.jpg"))[:, :, ::-1].copy()
     sup = supervise_image(img, SupervisionConfig())

@@ -22,7 +22,7 @@ from h2g_points.errors import InputError
 
 ProposalSource = Literal["builtin", "sam", "folder", "oracle"]
 DescriptorSource = Literal["builtin", "dino", "folder"]
-TreeMode = Literal["spectral", "containment"]
+TreeMode = Literal["auto", "spectral", "containment"]
 PROPOSAL_SOURCES = get_args(ProposalSource)
 DESCRIPTOR_SOURCES = get_args(DescriptorSource)
 TREE_MODES = get_args(TreeMode)
@@ -164,14 +164,16 @@ class SupervisionConfig:
     """Morphological closing of each leaf (pixels, odd; 0 or 1: none)."""
     min_leaf_area: int = 64
     """Connected leaf components smaller than this (pixels at processing size) are dropped."""
-    tree_mode: TreeMode = "spectral"
+    tree_mode: TreeMode = "auto"
     """'spectral' (the paper): per root group, recursive spectral bisection over all its leaves.
     'containment': the proposals' containment forest above the leaves, spectral bisection only among
-    the children of one proposal (see h2g_points.supervision.build.build_forest). Measured on the
-    synthetic tabletop (BENCHMARKS.md, "supervision"; triplet accuracy against the ground-truth
-    hierarchy): builtin proposals 0.60 spectral vs 0.59 containment, oracle proposals 0.83 vs 0.87.
-    No consistent win with the default builtin sources, so the paper's mode stays the default;
-    'containment' is better when the proposals themselves are good (oracle, likely SAM)."""
+    the children of one proposal (see h2g_points.supervision.build.build_forest). 'auto' (the
+    default): 'containment' for masks given from outside with their nesting ('folder', 'oracle'),
+    'spectral' for 'builtin' and 'sam' (:meth:`resolved_tree_mode`). Measured through to the exported
+    groups (docs/METHOD.md section 2): with oracle masks containment is ahead at the named levels on
+    both synthetic presets (0.830 / 0.792 against 0.821 / 0.781 on the tabletop, any / same level);
+    with builtin proposals it is behind (0.556 / 0.408 against 0.573 / 0.473). 'sam' keeps the
+    paper's mode: no checkpoint can be measured here."""
     flatten_gap: float = 0.0
     """Merge an internal node into its parent when their heights differ by less than this (0: binary trees)."""
     max_side: int = 0
@@ -182,6 +184,13 @@ class SupervisionConfig:
     """Write WORK/supervision/preview/<stem>.png (leaves coloured by tree) for a person to look at."""
     workers: int = 2
     """Worker processes (images in parallel); 0 or 1: in this process."""
+
+    def resolved_tree_mode(self) -> str:
+        """The tree mode :func:`h2g_points.supervision.build.build_forest` runs: ``tree_mode``, with
+        'auto' read as 'containment' for the 'folder' and 'oracle' proposals and 'spectral' otherwise."""
+        if self.tree_mode != "auto":
+            return self.tree_mode
+        return "containment" if self.proposals in ("folder", "oracle") else "spectral"
 
     def validate(self) -> None:
         def bad(key: str, expected: str, got) -> InputError:

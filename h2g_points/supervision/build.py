@@ -204,7 +204,7 @@ def supervise_image(
     geo_desc = geometry if getattr(cfg, "geometry_descriptors", False) else None
     z = leaf_descriptors(small, leaves.labels, leaves.n_leaves, cfg, stem=stem, geometry=geo_desc)
     t3 = time.perf_counter()
-    parents, heights = build_forest(leaves, z, cfg.tree_mode, cfg.flatten_gap)
+    parents, heights = build_forest(leaves, z, cfg.resolved_tree_mode(), cfg.flatten_gap)
     t4 = time.perf_counter()
     labels = leaves.labels
     if (h, w) != (H, W):

@@ -85,6 +85,8 @@ def _checkpoint_fingerprint(folder: str) -> list | None:
 def image_settings(cfg, view, scene_dir: Path) -> dict:
     """Everything the supervision of ``view`` depends on (hashed for the cache)."""
     sup = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name not in _NOT_CACHE_KEYS}
+    if "tree_mode" in sup:
+        sup["tree_mode"] = cfg.resolved_tree_mode()  # 'auto' caches as the mode it runs
     out = {
         "version": VERSION,
         "supervision": sup,
@@ -371,7 +373,7 @@ def supervise_scene(scene_dir: str | os.PathLike, work_dir: str | os.PathLike, c
                 "mean_proposals": float(np.mean([p["proposals"] for p in per])),
                 "proposals": scfg.proposals,
                 "descriptors": scfg.descriptors,
-                "tree_mode": scfg.tree_mode,
+                "tree_mode": scfg.resolved_tree_mode(),
                 "cues": geo.cues,
                 "mean_proposals3d": float(np.mean([p.get("proposals3d", 0) for p in per])),
                 "mean_straddling_dropped": float(np.mean([p.get("straddling_dropped", 0) for p in per])),

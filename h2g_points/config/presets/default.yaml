@@ -53,7 +53,7 @@ supervision:
   containment: 0.8
   closing_kernel: 5
   min_leaf_area: 64
-  tree_mode: spectral
+  tree_mode: auto
   flatten_gap: 0.0
   max_side: 0
   views: all

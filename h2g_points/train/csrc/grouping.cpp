@@ -16,16 +16,18 @@
 // theta = atan2(perp, radial) with perp^2 = r2 - a^2 and radial = sqrt(c) (p0 a - s0 rp) formed in
 // double (they cancel for nearby pairs); 0 where the pair coincides (perp^2 + (a - rp)^2 <= (rel p0)^2).
 // With float gradients, perp and radial are rounded to float before atan2 and the rest runs in float,
-// as the torch reference does; atan2 is then a branch-free polynomial (error < 1e-7 rad) so that the
-// loop over the M leaves vectorises.
+// as the torch reference does; atan2 and exp are then branch-free polynomials (atan2 error < 1e-7 rad)
+// evaluated in explicit vectors of the register width over the M leaves.
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <stdexcept>
 #include <string>
+#include <type_traits>
 #include <vector>
 
 #ifdef H2G_HAVE_OPENMP
@@ -69,6 +71,60 @@ inline float atan2_pos(float y, float x) {
 
 inline double atan2_pos(double y, double x) { return std::atan2(y, x); }
 
+// The float loops over the M leaves in explicit vectors of the register width (GCC's vectoriser left
+// the atan2 loop scalar): 16 lanes with AVX-512, 8 otherwise; the arrays are padded to a multiple.
+#if defined(__AVX512F__)
+constexpr int FL = 16;
+#else
+constexpr int FL = 8;
+#endif
+typedef float VF __attribute__((vector_size(4 * FL)));
+typedef int32_t VI __attribute__((vector_size(4 * FL)));
+
+inline VF vload(const float* p) {
+    VF v;
+    std::memcpy(&v, p, sizeof(v));
+    return v;
+}
+inline void vstore(float* p, VF v) { std::memcpy(p, &v, sizeof(v)); }
+
+// atan2_pos lane by lane, the same operations in the same order
+inline VF atan2_pos(VF y, VF x) {
+    const VF zero = VF{};
+    const VF ax = x < zero ? -x : x;
+    const VF hi = y < ax ? ax : y, lo = ax < y ? ax : y;
+    VF t = hi > zero ? lo / hi : zero;
+    const VI big = t > 0.41421356f;
+    t = big ? (t - 1.0f) / (t + 1.0f) : t;
+    const VF z = t * t;
+    VF p = zero - 0.06118065f;
+    p = p * z + 0.10607196f;
+    p = p * z - 0.14244835f;
+    p = p * z + 0.19998489f;
+    p = p * z - 0.33333313f;
+    p = p * z + 1.0f;
+    VF r = t * p + (big ? zero + 0.78539816f : zero);
+    r = y > ax ? 1.57079633f - r : r;
+    return x < zero ? 3.14159265f - r : r;
+}
+
+// exp_nonpos lane by lane
+inline VF exp_nonpos(VF x) {
+    x = x > -87.0f ? x : VF{} - 87.0f;
+    VF k;
+    for (int l = 0; l < FL; ++l) k[l] = std::floor(x[l] * 1.44269504f + 0.5f);
+    const VF r = (x - k * 0.693145751953125f) - k * 1.428606765330187e-6f;
+    VF p = VF{} + 1.0f / 720.0f;
+    p = p * r + 1.0f / 120.0f;
+    p = p * r + 1.0f / 24.0f;
+    p = p * r + 1.0f / 6.0f;
+    p = p * r + 0.5f;
+    p = p * r + 1.0f;
+    p = p * r + 1.0f;
+    const VI bits = (__builtin_convertvector(k, VI) + 127) << 23;
+    return p * (VF)bits;
+}
+
 // exp(x) for x <= 0 (softmax terms), branch-free so that loops vectorise: 2^k exp(r) with
 // |r| <= ln2/2 and a degree-6 Taylor polynomial (relative error < 2e-7); 0 below -87.
 inline float exp_nonpos(float x) {
@@ -106,9 +162,10 @@ double leaf_angle(int64_t B, int64_t M, const double* a, const double* r2, const
 #else
         const int tid = 0;
 #endif
-        std::vector<T> perp(M), radial(M), logit(M);
+        const int64_t Mp = (M + FL - 1) / FL * FL;  // padded for the float vectors (lanes >= M stay 0)
+        std::vector<T> perp(Mp), radial(Mp), logit(Mp);
         std::vector<T> inv_perp(M), a_over_perp(M);
-        std::vector<unsigned char> coincident(M);
+        std::vector<T> coincident(Mp);  // 1 where the pair coincides, else 0
         double* ap0 = acc.data() + size_t(tid) * 2 * M;
         double* arp = ap0 + M;
 #ifdef H2G_HAVE_OPENMP
@@ -127,7 +184,7 @@ double leaf_angle(int64_t B, int64_t M, const double* a, const double* r2, const
                 const double rad = sc * (p0[m] * am - s0b * rp[m]);
                 const double dar = am - rp[m];
                 const double lim = rel * p0[m];
-                coincident[m] = psq + dar * dar <= lim * lim;
+                coincident[m] = psq + dar * dar <= lim * lim ? T(1) : T(0);
                 perp[m] = T(pd);
                 radial[m] = T(rad);
                 const double ip = free ? 1.0 / pd : 0.0;
@@ -135,18 +192,40 @@ double leaf_angle(int64_t B, int64_t M, const double* a, const double* r2, const
                 a_over_perp[m] = T(am * ip);
             }
             T mx = T(-1e30);
-#pragma omp simd reduction(max : mx)
-            for (int64_t m = 0; m < M; ++m) {
-                const T th = coincident[m] ? T(0) : atan2_pos(perp[m], radial[m]);
-                logit[m] = th * T(-1.0 / tau);
-                mx = std::max(mx, logit[m]);
-            }
-            const T target = logit[inv[b]];
-            T se = 0;
-#pragma omp simd reduction(+ : se)
-            for (int64_t m = 0; m < M; ++m) {
-                logit[m] = exp_nonpos(logit[m] - mx);  // now exp(logit - max)
-                se += logit[m];
+            T target, se = 0;
+            if constexpr (std::is_same_v<T, float>) {
+                VI lane;
+                for (int l = 0; l < FL; ++l) lane[l] = l;
+                const float scale = float(-1.0 / tau);
+                VF vmx = VF{} - 1e30f;
+                for (int64_t m0 = 0; m0 < Mp; m0 += FL) {
+                    const VI valid = (lane + int32_t(m0)) < int32_t(M);
+                    const VF th = atan2_pos(vload(perp.data() + m0), vload(radial.data() + m0));
+                    const VF lg = (vload(coincident.data() + m0) != 0.0f ? VF{} : th) * scale;
+                    vstore(logit.data() + m0, lg);
+                    vmx = valid && lg > vmx ? lg : vmx;
+                }
+                for (int l = 0; l < FL; ++l) mx = std::max(mx, vmx[l]);
+                target = logit[inv[b]];
+                VF vse = VF{};
+                for (int64_t m0 = 0; m0 < Mp; m0 += FL) {
+                    const VI valid = (lane + int32_t(m0)) < int32_t(M);
+                    const VF e = valid ? exp_nonpos(vload(logit.data() + m0) - mx) : VF{};
+                    vstore(logit.data() + m0, e);  // now exp(logit - max)
+                    vse += e;
+                }
+                for (int l = 0; l < FL; ++l) se += vse[l];
+            } else {
+                for (int64_t m = 0; m < M; ++m) {
+                    const T th = coincident[m] != T(0) ? T(0) : atan2_pos(perp[m], radial[m]);
+                    logit[m] = th * T(-1.0 / tau);
+                    mx = std::max(mx, logit[m]);
+                }
+                target = logit[inv[b]];
+                for (int64_t m = 0; m < M; ++m) {
+                    logit[m] = exp_nonpos(logit[m] - mx);  // now exp(logit - max)
+                    se += logit[m];
+                }
             }
             const int64_t t = inv[b];
             total += double(mx + std::log(se) - target);
@@ -160,7 +239,7 @@ double leaf_angle(int64_t B, int64_t M, const double* a, const double* r2, const
                 const T pm = perp[m], rm = radial[m];
                 T den = pm * pm + rm * rm;
                 den = den > T(NORM_SQ_FLOOR) ? den : T(NORM_SQ_FLOOR);
-                const T Gd = coincident[m] ? T(0) : G / den;
+                const T Gd = coincident[m] != T(0) ? T(0) : G / den;
                 const T GE = Gd * rm;   // dL/dperp
                 const T GF = -Gd * pm;  // dL/dradial
                 gab[m] = GF * T(sc * p0[m]) - GE * a_over_perp[m];
