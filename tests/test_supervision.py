@@ -277,6 +277,29 @@ def test_containment_mode_keeps_the_proposal_nesting():
     assert p2.shape[0] == 6 and (p2[:5] == 5).all()
 
 
+def test_nesting_mode_is_the_containment_forest_as_given():
+    m = nested_masks()
+    leaves = build_leaves(ProposalSet.from_masks(m), closing_kernel=0, min_leaf_area=10)
+    leaf_of = {int(mk): a for a, mk in enumerate(leaves.leaf_mask)}
+    g = np.random.default_rng(0)
+    z = (np.ones((5, 5)) + 0.1 * g.normal(size=(5, 5))).astype(np.float32)  # siblings all alike
+    nest, h = build_forest(leaves, z, mode="nesting")
+    # the root proposal is one node over its three children (A, B' and its own leaf), A and B' one
+    # node each over their child proposal and their own leaf: 5 leaves + 3 internal nodes
+    assert nest.shape[0] == 8
+    root = int(nest[leaf_of[0]])
+    assert nest[root] == -1 and (nest == root).sum() == 3
+    assert nest[leaf_of[1]] == nest[leaf_of[2]] != root and nest[nest[leaf_of[1]]] == root
+    assert nest[leaf_of[3]] == nest[leaf_of[4]] != root and nest[nest[leaf_of[3]]] == root
+    assert (h[:5] == 0).all() and (h[5:] > 0).all()
+    # containment bisects the root's three children (one more internal node), and flattened with a
+    # gap above every height it is the same forest as nesting
+    cont, _ = build_forest(leaves, z, mode="containment")
+    assert cont.shape[0] == 9
+    flat, _ = build_forest(leaves, z, mode="containment", flatten_gap=2.0)
+    np.testing.assert_array_equal(flat, nest)
+
+
 def test_supervise_image_rejects_bad_images():
     with pytest.raises(InputError, match=r"image x: expected uint8 \[H, W, 3\] RGB"):
         supervise_image(np.zeros((10, 10), np.uint8), SupervisionConfig(), stem="x")
@@ -296,11 +319,13 @@ def test_tree_mode_auto_keeps_the_nesting_of_given_masks_only():
     from h2g_points.supervision.pipeline import image_settings
 
     assert load_config().supervision.tree_mode == "auto"
-    pairs = (("builtin", "spectral"), ("sam", "spectral"), ("folder", "containment"), ("oracle", "containment"))
+    pairs = (("builtin", "spectral"), ("sam", "spectral"), ("folder", "nesting"), ("oracle", "nesting"))
     for source, mode in pairs:
         assert SupervisionConfig(proposals=source).resolved_tree_mode() == mode
         assert SupervisionConfig(proposals=source, tree_mode="spectral").resolved_tree_mode() == "spectral"
-        assert SupervisionConfig(proposals=source, tree_mode="containment").resolved_tree_mode() == "containment"
+        assert (
+            SupervisionConfig(proposals=source, tree_mode="containment").resolved_tree_mode() == "containment"
+        )
 
     # 'auto' caches as the mode it runs: a work folder supervised with builtin proposals under the
     # old default 'spectral' keeps its cache, an explicit 'containment' does not share it

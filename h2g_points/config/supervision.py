@@ -22,7 +22,7 @@ from h2g_points.errors import InputError
 
 ProposalSource = Literal["builtin", "sam", "folder", "oracle"]
 DescriptorSource = Literal["builtin", "dino", "folder"]
-TreeMode = Literal["auto", "spectral", "containment"]
+TreeMode = Literal["auto", "spectral", "containment", "nesting"]
 PROPOSAL_SOURCES = get_args(ProposalSource)
 DESCRIPTOR_SOURCES = get_args(DescriptorSource)
 TREE_MODES = get_args(TreeMode)
@@ -167,13 +167,15 @@ class SupervisionConfig:
     tree_mode: TreeMode = "auto"
     """'spectral' (the paper): per root group, recursive spectral bisection over all its leaves.
     'containment': the proposals' containment forest above the leaves, spectral bisection only among
-    the children of one proposal (see h2g_points.supervision.build.build_forest). 'auto' (the
-    default): 'containment' for masks given from outside with their nesting ('folder', 'oracle'),
-    'spectral' for 'builtin' and 'sam' (:meth:`resolved_tree_mode`). Measured through to the exported
-    groups (docs/METHOD.md section 2): with oracle masks containment is ahead at the named levels on
-    both synthetic presets (0.830 / 0.792 against 0.821 / 0.781 on the tabletop, any / same level);
-    with builtin proposals it is behind (0.556 / 0.408 against 0.573 / 0.473). 'sam' keeps the
-    paper's mode: no checkpoint can be measured here."""
+    the children of one proposal. 'nesting': the containment forest as given, a proposal with many
+    children one node over all of them (see h2g_points.supervision.build.build_forest). 'auto' (the
+    default): 'nesting' for masks given from outside with their levels ('folder', 'oracle'),
+    'spectral' for 'builtin' and 'sam' (:meth:`resolved_tree_mode`). Measured through to the
+    exported groups with oracle masks (docs/METHOD.md section 2; any / same named level, tabletop and
+    cluttered): spectral 0.821 / 0.781 and 0.769 / 0.719, containment 0.830 / 0.792 and 0.783 /
+    0.732, nesting 0.823 / 0.811 and 0.774 / 0.749 with group counts per level within 1.5x of the
+    truth's; with builtin proposals containment is behind spectral (0.556 / 0.408 against 0.573 /
+    0.473). 'sam' keeps the paper's mode: no checkpoint can be measured here."""
     flatten_gap: float = 0.0
     """Merge an internal node into its parent when their heights differ by less than this (0: binary trees)."""
     max_side: int = 0
@@ -187,10 +189,10 @@ class SupervisionConfig:
 
     def resolved_tree_mode(self) -> str:
         """The tree mode :func:`h2g_points.supervision.build.build_forest` runs: ``tree_mode``, with
-        'auto' read as 'containment' for the 'folder' and 'oracle' proposals and 'spectral' otherwise."""
+        'auto' read as 'nesting' for the 'folder' and 'oracle' proposals and 'spectral' otherwise."""
         if self.tree_mode != "auto":
             return self.tree_mode
-        return "containment" if self.proposals in ("folder", "oracle") else "spectral"
+        return "nesting" if self.proposals in ("folder", "oracle") else "spectral"
 
     def validate(self) -> None:
         def bad(key: str, expected: str, got) -> InputError:

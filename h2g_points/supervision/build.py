@@ -40,6 +40,11 @@ def build_forest(
       two children orders them by :func:`spectral_tree` over their area-weighted mean descriptors,
       and a proposal with one child is skipped. With weak descriptors (``builtin``) this keeps the
       nesting the proposals already found and lets the descriptors decide only among siblings.
+    - ``nesting``: the containment forest as the proposals give it: a proposal with more than two
+      children is one node over all of them (no bisection among siblings), so that a tree's depth
+      counts proposals and the export's levels (relative depth on the root-to-leaf paths) follow
+      the masks' own levels (a group, its objects, their parts). The same forest as
+      ``containment`` with a ``flatten_gap`` above 1 (every sibling tree flattened into its root).
 
     Internal nodes of a group are numbered after all leaves, group by group (groups ordered by
     their lowest leaf). A group of one leaf is that leaf alone (a root).
@@ -75,7 +80,7 @@ def build_forest(
             sub = z[members]
             p, h = _group_tree(affinity(sub), flatten_gap)
             attach(p, h, members)
-    elif mode == "containment":
+    elif mode in ("containment", "nesting"):
         M = leaves.mask_parents.shape[0]
         kids: list[list[int]] = [[] for _ in range(M)]
         for m in range(M):
@@ -99,7 +104,14 @@ def build_forest(
                 return items[0]
             nodes = [it[0] for it in items]
             desc = l2_normalize(np.stack([it[1] for it in items]))
-            p, h = _group_tree(affinity(desc), flatten_gap)
+            if mode == "nesting":  # one node over all of them: the proposal itself
+                k = len(nodes)
+                W = affinity(desc)
+                cross = W[~np.eye(k, dtype=bool)]
+                p = np.asarray([k] * k + [-1], np.int64)
+                h = np.asarray([0.0] * k + [1.0 - float(cross.mean())])
+            else:
+                p, h = _group_tree(affinity(desc), flatten_gap)
             top = attach(p, h, nodes)  # the sub-tree's leaves stand for `nodes`
             return top, sum(it[1] for it in items), sum(it[2] for it in items)
 
@@ -107,7 +119,7 @@ def build_forest(
             build(root)
     else:
         raise InputError(
-            f"config key 'supervision.tree_mode': expected 'spectral' or 'containment', got {mode!r}"
+            f"config key 'supervision.tree_mode': expected 'spectral', 'containment' or 'nesting', got {mode!r}"
         )
     return np.asarray(parents, dtype=np.int64), np.asarray(heights, dtype=np.float64)
 
