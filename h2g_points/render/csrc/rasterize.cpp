@@ -72,7 +72,6 @@ void sort_by_depth(std::vector<int32_t>& ids, const T* depth) {
 // meets far fewer splats per pixel than a 16 x 1 row segment (about 62 list entries per 4 x 4 block
 // against 92 per row segment on the standard benchmark scene), and every per-splat step is per group.
 constexpr int BW = 4;
-constexpr int CHUNK = 64;  // list entries filtered by may_take at a time
 template <typename T>
 struct Block {
     static constexpr int L = simd::Simd<T>::L;
@@ -343,54 +342,24 @@ struct Step {
     K free;   // take and alpha not clamped (the clamp passes no gradient)
 };
 
-// sigma log2(e) of splat s at the group's pixel centres
 template <typename T>
-inline typename Simd<T>::V sigma_log2e(const Packed<T>& s, const typename Simd<T>::V& fx,
-                                       const typename Simd<T>::V& fy) {
-    using V = typename Simd<T>::V;
-    const V dx = s.x - fx, dy = s.y - fy;
-    return (s.ha2 * dx + s.b2 * dy) * dx + (s.c2 * dy) * dy;
-}
-
-// Whether some lane of the group that is not done may take splat s (sigma log2(e) = s2): false only
-// where composite_step would give every lane alpha = 0 (sigma < 0, or op exp(-sigma) < ALPHA_MIN with
-// a margin of 1e-3 in log2 units, far above exp2's error and the rounding of lop - s2), so skipping
-// the step changes nothing. Most of a block's list entries are such splats (its pixels lie outside
-// their alpha >= ALPHA_MIN ellipse although the ellipse's row and column ranges meet the block's),
-// and the test costs a few instructions where the step costs about ninety.
-template <typename T>
-inline bool may_take(const Packed<T>& s, const typename Simd<T>::V& s2, typename Mask<T>::K done) {
-    using V = typename Simd<T>::V;
-    constexpr T log2_alpha_min = T(-7.9943534368588578);  // log2(1 / 255)
-    const T lim = s.lop - log2_alpha_min + T(1e-3);        // -inf for op = 0
-    return kany(le_m(kandn(ge(s2, V{}), done), s2, V{} + lim));
-}
-
-template <typename T>
-inline Step<T> composite_step(const Packed<T>& s, const typename Simd<T>::V& s2, typename Simd<T>::V& tr,
-                              typename Mask<T>::K done) {
+inline Step<T> composite_step(const Packed<T>& s, const typename Simd<T>::V& fx, const typename Simd<T>::V& fy,
+                              typename Simd<T>::V& tr, typename Mask<T>::K done) {
     using V = typename Simd<T>::V;
     using K = typename Mask<T>::K;
     Step<T> o;
+    const V dx = s.x - fx, dy = s.y - fy;
+    const V s2 = (s.ha2 * dx + s.b2 * dy) * dx + (s.c2 * dy) * dy;  // sigma log2(e)
     o.raw = vexp2(s.lop - s2);
     const K ok = ge_m(kandn(ge(s2, V{}), done), o.raw, V{} + T(ALPHA_MIN));
-    const V alpha = min_or_zero(ok, o.raw, V{} + T(ALPHA_MAX));  // 0 where the lane does not take part
-    const V next = tr - tr * alpha;  // exactly tr where alpha is 0
+    const V alpha = min_or_zero(ok, o.raw, V{} + T(ALPHA_MAX));
+    const V next = tr - tr * alpha;
     o.term = le_m(ok, next, V{} + T(T_MIN));  // only lanes with alpha > 0 can reach it
-    o.tb = tr;
-    // A lane stops once per pixel: on the common path every lane moves to `next` (unchanged where it
-    // does not take part), so the loop-carried transmittance is one FMA per splat, not FMA, compare
-    // and blend; the rare step where some lane stops takes the branch (the same values either way).
-    if (__builtin_expect(kany(o.term), 0)) {
-        o.take = kandn(ok, o.term);
-        o.alpha = zero_unless(o.take, alpha);
-        tr = select(o.take, next, tr);
-    } else {
-        o.take = ok;
-        o.alpha = alpha;
-        tr = next;
-    }
+    o.take = kandn(ok, o.term);
+    o.alpha = zero_unless(o.take, alpha);
     o.free = le_m(o.take, o.raw, V{} + T(ALPHA_MAX));
+    o.tb = tr;
+    tr = select(o.take, next, tr);
     return o;
 }
 
@@ -466,56 +435,39 @@ void fwd_impl(const RasterIn<T>& in, T* color, T* t_final, T* depth_sum, int32_t
                         for (int l = 0; l < L; ++l) vtw[l] = V{}, vti[l] = M{} - 1;
                     int nev = 0;
                     int bcnt[NBLK] = {0};
-                    // the block's list in chunks: first, branch-free, the entries some lane may take
-                    // (may_take; about half of them), then the compositing steps over those only
-                    int32_t cand[CHUNK];
-                    bool stop = false;
-                    for (int k0 = 0; k0 < nrow && !stop; k0 += CHUNK) {
-                        const int k1 = std::min(nrow, k0 + CHUNK);
-                        int nc = 0;
-                        for (int k = k0; k < k1; ++k) {
-                            const int j = rows[k];
-                            cand[nc] = j;
-                            nc += may_take(s[j], sigma_log2e(s[j], fx, fy), done);
+                    for (int k = 0; k < nrow; ++k) {  // branch-free over the block's list
+                        const int j = rows[k];
+                        const Step<T> st = composite_step(s[j], fx, fy, tr, done);
+                        const V w = st.alpha * st.tb;
+                        last = select(st.take, V{} + T(j + 1), last);
+                        dacc += w * s[j].z;
+                        if (deferred) {  // events where some lane takes the splat, and which lanes
+                            const uint32_t bits = kbits(st.take);
+                            ev_w[nev] = w;
+                            ev_id[nev] = sid[j];
+                            ev_bits[nev] = int32_t(bits);
+                            nev += bits != 0;
+                        } else {
+                            const T* __restrict v = values + int64_t(sid[j]) * C;
+                            for (int c = 0; c < C; ++c) acc[c] += w * v[c];
                         }
-                        for (int c0 = 0; c0 < nc; ++c0) {
-                            const int j = cand[c0];
-                            const V s2 = sigma_log2e(s[j], fx, fy);
-                            const Step<T> st = composite_step(s[j], s2, tr, done);
-                            const V w = st.alpha * st.tb;
-                            last = select(st.take, V{} + T(j + 1), last);
-                            dacc += w * s[j].z;
-                            if (deferred) {  // events where some lane takes the splat, and which lanes
-                                const uint32_t bits = kbits(st.take);
-                                ev_w[nev] = w;
-                                ev_id[nev] = sid[j];
-                                ev_bits[nev] = int32_t(bits);
-                                nev += bits != 0;
-                            } else {
-                                const T* __restrict v = values + int64_t(sid[j]) * C;
-                                for (int c = 0; c < C; ++c) acc[c] += w * v[c];
-                            }
-                            if (top_k) {  // lanes whose weight beats their current K-th largest
-                                uint32_t bits = kbits(gt(w, kth));
-                                while (bits) {
-                                    const int l = __builtin_ctz(bits);
-                                    bits &= bits - 1;
-                                    if (top_k <= L) {
-                                        topk_insert_vec<T>(vtw[l], vti[l], w[l], sid[j]);
-                                        kth[l] = vtw[l][top_k - 1];
-                                    } else {
-                                        topk_insert(&tw[l * kk], &ti[l * kk], cnt[l], top_k, w[l], sid[j]);
-                                        if (cnt[l] == top_k) kth[l] = tw[l * kk + top_k - 1];
-                                    }
+                        if (top_k) {  // lanes whose weight beats their current K-th largest
+                            uint32_t bits = kbits(gt(w, kth));
+                            while (bits) {
+                                const int l = __builtin_ctz(bits);
+                                bits &= bits - 1;
+                                if (top_k <= L) {
+                                    topk_insert_vec<T>(vtw[l], vti[l], w[l], sid[j]);
+                                    kth[l] = vtw[l][top_k - 1];
+                                } else {
+                                    topk_insert(&tw[l * kk], &ti[l * kk], cnt[l], top_k, w[l], sid[j]);
+                                    if (cnt[l] == top_k) kth[l] = tw[l * kk + top_k - 1];
                                 }
                             }
-                            if (kany(st.term)) {
-                                done = kor(done, st.term);
-                                if (kall(done)) {
-                                    stop = true;
-                                    break;
-                                }
-                            }
+                        }
+                        if (kany(st.term)) {
+                            done = kor(done, st.term);
+                            if (kall(done)) break;
                         }
                     }
                     const int nx = std::min(BW, W - x0);  // valid lanes per block row
@@ -695,9 +647,7 @@ void bwd_impl(const RasterIn<T>& in, const T* t_final, const int32_t* n_contrib,
                     int nev = 0;
                     for (int k = 0; k < nrow && rows[k] < jmax; ++k) {
                         const int j = rows[k];
-                        const V s2 = sigma_log2e(s[j], fx, fy);
-                        if (!may_take(s[j], s2, done)) continue;  // no lane takes it (as in the forward)
-                        const Step<T> st = composite_step(s[j], s2, tr, done);
+                        const Step<T> st = composite_step(s[j], fx, fy, tr, done);
                         e_alpha[nev] = st.alpha, e_tb[nev] = st.tb;
                         e_free[nev] = st.free;
                         e_j[nev] = j;
