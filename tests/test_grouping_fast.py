@@ -46,10 +46,11 @@ def _batch(B, D, M, seed, dtype, scale=0.8):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_ray_terms_equal_the_reference(dtype, seed):
+@pytest.mark.parametrize("M", [7, 19])  # the float kernel's vectors: one padded, and more than one
+def test_ray_terms_equal_the_reference(dtype, seed, M):
     c = [1.0, 0.7, 1.6][seed]
     cfg = LossConfig(compact_margin=0.05, max_norm=1.0)
-    B, D, M = 300, 9, 7
+    B, D = 300, 9
     ss, inv = _batch(B, D, M, seed, dtype)
     ss[5] = ss[6]  # identical rays
     inv[6] = inv[5]
