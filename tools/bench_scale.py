@@ -29,7 +29,16 @@ from pathlib import Path
 
 from tools.benchmarks_md import machine_line, update_section
 
-DEFAULT_ITERATIONS = {"colour": 3000, "grouping": 20000}
+
+def _default_iterations() -> dict[str, int]:
+    """The default preset's iteration counts, which the projections in brackets assume."""
+    from h2g_points.config import load_config
+
+    cfg = load_config()
+    return {"colour": int(cfg.colour.iterations), "grouping": int(cfg.grouping.iterations)}
+
+
+DEFAULT_ITERATIONS = _default_iterations()
 MEMORY_GOAL_GB = 16.0
 LOAD = os.getloadavg()  # at the start
 
@@ -113,23 +122,31 @@ def run_case(root: Path, scene: Path, sup_work: Path, views: int, splats: int, a
         loop = grouping["loop_seconds"]
         by["grouping"]["s_per_iteration"] = round(loop / args.grouping, 4)
         by["grouping"]["one_off_s"] = round(by["grouping"]["wall_s"] - loop, 2)
-    for stage, r in by.items():
-        if "s_per_iteration" in r:
-            r["projected_defaults_s"] = round(
-                r["one_off_s"] + r["s_per_iteration"] * DEFAULT_ITERATIONS[stage], 1
-            )
-    return {"views": views, "splats": splats, "stages": rows}
+    case = {"views": views, "splats": splats, "stages": rows}
+    _project([case])
+    return case
 
 
-def _markdown(cases: list[dict], setup: dict, cmd: str, args) -> str:
+def _project(cases: list[dict]) -> None:
+    """Each looped stage's seconds at the default iteration counts: one-off + per-iteration x count."""
+    for c in cases:
+        for r in c["stages"]:
+            if "s_per_iteration" in r:
+                r["projected_defaults_s"] = round(
+                    r["one_off_s"] + r["s_per_iteration"] * DEFAULT_ITERATIONS[r["stage"]], 1
+                )
+
+
+def _markdown(cases: list[dict], setup: dict, run: dict, args) -> str:
     md = [
         "## Scale: time and memory against splats and views",
         "",
-        f"`{cmd}` on {machine_line()}, {time.strftime('%Y-%m-%d %H:%M')}; load average (1 min) "
-        f"{LOAD[0]:.1f} at the start, {os.getloadavg()[0]:.1f} at the end (other jobs distort the seconds, "
-        "not the memory).",
+        f"`{run['command']}` on {run['machine']}, {run['when']}; load average (1 min) "
+        f"{run['load_start']:.1f} at the start, {run['load_end']:.1f} at the end (other jobs distort the "
+        "seconds, not the memory).",
         f"Synthetic tabletop at {args.size}; initial splats = `scene.densify_to`; colour {args.colour} and "
-        f"grouping {args.grouping} iterations (projected to the defaults' 3000 and 20000 in brackets); "
+        f"grouping {args.grouping} iterations (projected to the defaults' {DEFAULT_ITERATIONS['colour']} and "
+        f"{DEFAULT_ITERATIONS['grouping']} in brackets); "
         "every stage in its own process: wall seconds / peak resident MB of that process. Goal: peak "
         f"memory <= {MEMORY_GOAL_GB:g} GiB at the defaults.",
         "",
@@ -159,7 +176,30 @@ def main() -> int:
     ap.add_argument("--grouping", type=int, default=500, help="grouping iterations")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument(
+        "--from-json",
+        type=Path,
+        metavar="JSON",
+        help="no runs: the table of an earlier invocation's printed JSON, its projections recomputed "
+        "for today's default iteration counts (with --write, into BENCHMARKS.md)",
+    )
     args = ap.parse_args()
+    if args.from_json is not None:
+        doc = json.loads(args.from_json.read_text())
+        run = doc["run"]
+        args.size, args.colour, args.grouping = run["size"], run["colour"], run["grouping"]
+        cases = doc["cases"]
+        _project(cases)
+        run = dict(
+            run,
+            command=run["command"]
+            + f" (projections: python -m tools.bench_scale --from-json {args.from_json})",
+        )
+        md = _markdown(cases, {int(k): v for k, v in doc["setup"].items()}, run, args)
+        print(md)
+        if not args.no_write:
+            update_section("scale", md)
+        return 0
     args.root.mkdir(parents=True, exist_ok=True)
     size = tuple(int(x) for x in args.size.split("x"))
     cases, setup = [], {}
@@ -173,10 +213,19 @@ def main() -> int:
             print(f"[{views} views, {n} splats] running", file=sys.stderr, flush=True)
             cases.append(run_case(args.root, scene, sup_work, views, n, args))
             print(json.dumps(cases[-1]), file=sys.stderr, flush=True)
-    print(json.dumps({"setup": setup, "cases": cases}, indent=1))
+    run = {
+        "command": ("python -m tools.bench_scale " + shlex.join(sys.argv[1:])).strip(),
+        "machine": machine_line(),
+        "when": time.strftime("%Y-%m-%d %H:%M"),
+        "load_start": LOAD[0],
+        "load_end": os.getloadavg()[0],
+        "size": args.size,
+        "colour": args.colour,
+        "grouping": args.grouping,
+    }
+    print(json.dumps({"run": run, "setup": setup, "cases": cases}, indent=1))
     if not args.no_write:
-        cmd = ("python -m tools.bench_scale " + shlex.join(sys.argv[1:])).strip()
-        update_section("scale", _markdown(cases, setup, cmd, args))
+        update_section("scale", _markdown(cases, setup, run, args))
     return 0
 
 
