@@ -49,26 +49,6 @@ int resolve_threads(int threads) {
 #endif
 }
 
-// atan2(y, x) for y >= 0, in [0, pi]; atan2(0, 0) = 0.
-inline float atan2_pos(float y, float x) {
-    const float ax = std::fabs(x);
-    const float hi = std::max(y, ax), lo = std::min(y, ax);
-    float t = hi > 0.0f ? lo / hi : 0.0f;  // in [0, 1]
-    const bool big = t > 0.41421356f;      // tan(pi/8): atan(t) = pi/4 + atan((t - 1) / (t + 1))
-    t = big ? (t - 1.0f) / (t + 1.0f) : t;
-    const float z = t * t;
-    // atan(t) / t as a polynomial in t^2 on [0, tan(pi/8)] (least squares, |error| < 6e-10)
-    float p = -0.06118065f;
-    p = p * z + 0.10607196f;
-    p = p * z - 0.14244835f;
-    p = p * z + 0.19998489f;
-    p = p * z - 0.33333313f;
-    p = p * z + 1.0f;
-    float r = t * p + (big ? 0.78539816f : 0.0f);
-    r = y > ax ? 1.57079633f - r : r;
-    return x < 0.0f ? 3.14159265f - r : r;
-}
-
 inline double atan2_pos(double y, double x) { return std::atan2(y, x); }
 
 // The float loops over the M leaves in explicit vectors of the register width (GCC's vectoriser left
@@ -88,7 +68,9 @@ inline VF vload(const float* p) {
 }
 inline void vstore(float* p, VF v) { std::memcpy(p, &v, sizeof(v)); }
 
-// atan2_pos lane by lane, the same operations in the same order
+// atan2(y, x) for y >= 0, in [0, pi], lane by lane; atan2(0, 0) = 0. tan(pi/8) splits the range:
+// above it atan(t) = pi/4 + atan((t - 1) / (t + 1)); atan(t) / t is a polynomial in t^2 on
+// [0, tan(pi/8)] (least squares, |error| < 6e-10)
 inline VF atan2_pos(VF y, VF x) {
     const VF zero = VF{};
     const VF ax = x < zero ? -x : x;
@@ -108,7 +90,8 @@ inline VF atan2_pos(VF y, VF x) {
     return x < zero ? 3.14159265f - r : r;
 }
 
-// exp_nonpos lane by lane
+// exp(x) for x <= 0 (the softmax terms), lane by lane: 2^k exp(r) with |r| <= ln2/2 and a degree-6
+// Taylor polynomial (relative error < 2e-7); 0 below -87
 inline VF exp_nonpos(VF x) {
     x = x > -87.0f ? x : VF{} - 87.0f;
     VF k;
@@ -123,23 +106,6 @@ inline VF exp_nonpos(VF x) {
     p = p * r + 1.0f;
     const VI bits = (__builtin_convertvector(k, VI) + 127) << 23;
     return p * (VF)bits;
-}
-
-// exp(x) for x <= 0 (softmax terms), branch-free so that loops vectorise: 2^k exp(r) with
-// |r| <= ln2/2 and a degree-6 Taylor polynomial (relative error < 2e-7); 0 below -87.
-inline float exp_nonpos(float x) {
-    x = x > -87.0f ? x : -87.0f;
-    const float k = std::floor(x * 1.44269504f + 0.5f);
-    const float r = (x - k * 0.693145751953125f) - k * 1.428606765330187e-6f;
-    float p = 1.0f / 720.0f;
-    p = p * r + 1.0f / 120.0f;
-    p = p * r + 1.0f / 24.0f;
-    p = p * r + 1.0f / 6.0f;
-    p = p * r + 0.5f;
-    p = p * r + 1.0f;
-    p = p * r + 1.0f;
-    const int32_t bits = (int32_t(k) + 127) << 23;
-    return p * __builtin_bit_cast(float, bits);
 }
 
 inline double exp_nonpos(double x) { return std::exp(x); }
