@@ -134,27 +134,40 @@ def _merge_hierarchy(
     agree = float(geo.get("agree", 1.0)) if geo else 1.0
     jump_col = 2 + gkeys.index("jump") if "jump" in gkeys else -1
 
-    def dist(i: int, j: int) -> float:
-        row = nbr[i][j]
-        s, c = row[0], row[1]
-        inter_c = np.minimum(hc[i] / size[i], hc[j] / size[j]).sum() / 3.0
-        if jump_col >= 0 and row[jump_col] > 0.5 * c and inter_c <= agree:
-            return np.inf  # a depth jump between regions that do not look alike: never merged
-        edge = min(s / c / bscale, 4.0) / 4.0
-        for k, wk in enumerate(gw):
-            edge += wk * row[2 + k] / c
-        ti, tj = ht[i] / ht[i].sum(), ht[j] / ht[j].sum()
-        inter_t = np.minimum(ti, tj).sum()
-        return (
-            wb * edge * 2.0
-            + wc * (1.0 - inter_c)
-            + wt * (1.0 - inter_t)
-            + _SIZE_WEIGHT * (size[i] + size[j]) / total
-        )
+    # normalised histograms, one row per region (updated on merges); the histogram intersections of
+    # one region with many others are one numpy call (row sums are the per-pair sums, bit for bit)
+    hcn = hc / size[:, None]
+    htn = ht / ht.sum(axis=1, keepdims=True)
+
+    def dists(i: int, ks: list[int]) -> list[float]:
+        """The merge costs of region i with each of the regions ks (inf: never merged)."""
+        if not ks:
+            return []
+        inter_cs = np.minimum(hcn[i], hcn[ks]).sum(axis=1) / 3.0
+        inter_ts = np.minimum(htn[i], htn[ks]).sum(axis=1)
+        out = []
+        for j, inter_c, inter_t in zip(ks, inter_cs, inter_ts):
+            row = nbr[i][j]
+            s, c = row[0], row[1]
+            if jump_col >= 0 and row[jump_col] > 0.5 * c and inter_c <= agree:
+                out.append(np.inf)  # a depth jump between regions that do not look alike: never merged
+                continue
+            edge = min(s / c / bscale, 4.0) / 4.0
+            for k, wk in enumerate(gw):
+                edge += wk * row[2 + k] / c
+            out.append(
+                wb * edge * 2.0
+                + wc * (1.0 - inter_c)
+                + wt * (1.0 - inter_t)
+                + _SIZE_WEIGHT * (size[i] + size[j]) / total
+            )
+        return out
 
     version = [0] * S
-    heap = [(dist(i, j), i, j, 0, 0) for i in range(S) for j in nbr[i] if i < j]
-    heap = [e for e in heap if e[0] < np.inf]
+    heap = []
+    for i in range(S):
+        ks = [j for j in nbr[i] if i < j]
+        heap.extend((d, i, j, 0, 0) for d, j in zip(dists(i, ks), ks) if d < np.inf)
     heapq.heapify(heap)
     uf = np.arange(S)
     active = S
@@ -195,9 +208,11 @@ def _merge_hierarchy(
                 nbr[i][k] = list(row)
             nbr[k][i] = nbr[i][k]
         nbr[j] = {}
-        for k in nbr[i]:
+        hcn[i] = hc[i] / size[i]
+        htn[i] = ht[i] / ht[i].sum()
+        ks = list(nbr[i])
+        for k, dab in zip(ks, dists(i, ks)):  # the cost is symmetric in the two regions
             a, b = (i, k) if i < k else (k, i)
-            dab = dist(a, b)
             if dab < np.inf:
                 heapq.heappush(heap, (dab, a, b, version[a], version[b]))
         active -= 1
