@@ -17,6 +17,7 @@ pybind11_add_module(_core MODULE
   h2g_points/render/csrc/rasterize.cpp)
 target_include_directories(_core PRIVATE h2g_points/render/csrc)
 pybind11_add_module(_grouping_core MODULE h2g_points/train/csrc/grouping.cpp)
+target_include_directories(_grouping_core PRIVATE h2g_points/render/csrc)  # simd.h
 # h2g_points.utils._hdbscan_core: HDBSCAN's dense single-linkage tree for the evaluation's group
 # recall (optional at run time: a numpy fallback computes the same bits, more slowly)
 pybind11_add_module(_hdbscan_core MODULE h2g_points/utils/csrc/hdbscan_core.cpp)

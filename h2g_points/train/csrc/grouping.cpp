@@ -24,11 +24,12 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
-#include <cstring>
 #include <stdexcept>
 #include <string>
 #include <type_traits>
 #include <vector>
+
+#include "simd.h"
 
 #ifdef H2G_HAVE_OPENMP
 #include <omp.h>
@@ -51,22 +52,13 @@ int resolve_threads(int threads) {
 
 inline double atan2_pos(double y, double x) { return std::atan2(y, x); }
 
-// The float loops over the M leaves in explicit vectors of the register width (GCC's vectoriser left
-// the atan2 loop scalar): 16 lanes with AVX-512, 8 otherwise; the arrays are padded to a multiple.
-#if defined(__AVX512F__)
-constexpr int FL = 16;
-#else
-constexpr int FL = 8;
-#endif
-typedef float VF __attribute__((vector_size(4 * FL)));
-typedef int32_t VI __attribute__((vector_size(4 * FL)));
-
-inline VF vload(const float* p) {
-    VF v;
-    std::memcpy(&v, p, sizeof(v));
-    return v;
-}
-inline void vstore(float* p, VF v) { std::memcpy(p, &v, sizeof(v)); }
+// The float loops over the M leaves in explicit vectors of the register width (simd.h, shared with
+// the rasteriser; GCC's vectoriser left the atan2 loop scalar); the arrays are padded to a multiple.
+using VF = h2g::simd::Simd<float>::V;
+using VI = h2g::simd::Simd<float>::M;
+constexpr int FL = h2g::simd::Simd<float>::L;
+using h2g::simd::vload;
+using h2g::simd::vstore;
 
 // atan2(y, x) for y >= 0, in [0, pi], lane by lane; atan2(0, 0) = 0. tan(pi/8) splits the range:
 // above it atan(t) = pi/4 + atan((t - 1) / (t + 1)); atan(t) / t is a polynomial in t^2 on
