@@ -22,7 +22,7 @@ import pytest
 
 from h2g_points.errors import InputError
 from h2g_points.eval.completeness import completeness, iou_curve, threshold_grid
-from h2g_points.eval.recall import group_recall, recursive_hdbscan
+from h2g_points.eval.recall import group_recall, iou_matrix, recursive_hdbscan
 from h2g_points.export.config import EPS_SCHEDULE
 from h2g_points.utils.hdbscan_tree import (
     ClusterTree,
@@ -376,3 +376,53 @@ def test_evaluate_on_worker_processes_equals_the_first_implementation(tmp_path, 
     assert on_workers == here == reference
     rec = reference["group_recall"]
     assert rec["views"] == 3 and rec["candidates_per_view"] >= 5 and 0.99 < rec["native"]["miou"] < 1.0
+
+
+def _low_rank_view(seed: int, n: int = 1500, dim: int = 64, rank: int = 12):
+    """The planted hierarchy of ``_view_features`` with its noise inside a ``rank``-dimensional
+    subspace of ``dim`` (as a rendered tangent map of the default field: 33 of 256), float32."""
+    rng = np.random.default_rng(seed)
+    basis = np.linalg.qr(rng.normal(size=(dim, rank)))[0].T  # [rank, dim] orthonormal rows
+    fine = rng.integers(0, 16, n)
+    z = np.zeros((n, rank))
+    z[np.arange(n), fine // 4] = 1.0
+    z[np.arange(n), 4 + (fine // 2) % 4] += 0.3
+    z[np.arange(n), 8 + fine % 4] += 0.08
+    z += 0.03 * rng.normal(size=z.shape)
+    h = z @ basis
+    norm = np.linalg.norm(h, axis=1, keepdims=True)
+    return (np.arcsinh(norm) * h / norm).astype(np.float32), fine  # a radial rescale keeps the span
+
+
+def test_span_coordinates_keep_every_distance_in_fewer_dimensions():
+    from scipy.spatial.distance import pdist
+
+    from h2g_points.eval.recall import span_coordinates
+
+    x, _ = _low_rank_view(0)
+    y = span_coordinates(x)
+    assert y.shape == (x.shape[0], 12) and y.dtype == np.float64
+    d0, d1 = pdist(x.astype(np.float64)), pdist(y)
+    assert np.max(np.abs(d0 - d1) / d0) < 1e-5  # float32 rounding of the map's own values
+    full, _ = _view_features(0)  # noise in every direction: the features stay as given
+    assert span_coordinates(full) is full
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_recursive_hdbscan_in_the_span_equals_the_reference_and_recovers_the_groups(seed, monkeypatch):
+    from h2g_points.eval import recall
+
+    x, fine = _low_rank_view(seed)
+    kw = dict(min_size=30, max_points=500, seed=seed)
+    ref = recursive_hdbscan(x, EPS_SCHEDULE, method="reference", **kw)
+    monkeypatch.setattr(recall, "_PARALLEL_MIN_POINTS", 100)
+    for workers in (1, 3):
+        got = recursive_hdbscan(x, EPS_SCHEDULE, workers=workers, **kw)
+        assert len(got) == len(ref) and all(np.array_equal(a, b) for a, b in zip(got, ref))
+    given = recursive_hdbscan(x, EPS_SCHEDULE, span=False, **kw)  # in the 64 rendered dimensions
+    groups = [fine == g for g in range(16)] + [fine // 4 == g for g in range(4)]
+    a = group_recall(got, groups, [1000], seeds=1).summary(auc_budgets=[])["native"]["miou"]
+    b = group_recall(given, groups, [1000], seeds=1).summary(auc_budgets=[])["native"]["miou"]
+    assert a == pytest.approx(0.6, abs=0.05) and abs(a - b) < 0.01  # both 0.6 on these two seeds
+    coarse = iou_matrix(got, groups[16:]).max(axis=0)  # the four coarse groups come out whole
+    assert np.all(coarse > 0.95)

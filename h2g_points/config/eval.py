@@ -29,6 +29,11 @@ class EvalConfig:
     max_cluster_points: int = 3000
     """Group recall: HDBSCAN sees at most this many pixels of a leaf (a seeded random subset); the
     other pixels join the nearest cluster centroid (not in the paper; for CPU speed)."""
+    feature_span: bool = True
+    """Group recall: HDBSCAN clusters the pixels' features in the coordinates of their own span
+    (:func:`h2g_points.eval.recall.span_coordinates`: every distance kept, 33 of 256 dimensions for
+    the default field), not in the rendered D dimensions; the candidates then differ from ``false``
+    only where rounding breaks HDBSCAN's ties another way (docs/METHOD.md section 5)."""
     min_gt_pixels: int = 30
     """Ground-truth groups with fewer pixels in a view are left out of that view's group recall."""
     views: Literal["held-out", "all"] = "held-out"

@@ -95,6 +95,7 @@ def _candidates(tangent: np.ndarray, ec, seed: int, workers: int = 1) -> list[np
         max_points=ec.max_cluster_points,
         seed=seed,
         workers=workers,
+        span=ec.feature_span,
     )
 
 

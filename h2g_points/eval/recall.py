@@ -19,6 +19,14 @@ on ~10^5 pixels):
   ``get_clusters``); the labels equal a fresh ``HDBSCAN(cluster_selection_epsilon=eps).fit`` on the
   same sample (tested).
 
+- The features are first moved to the coordinates of their own affine span
+  (:func:`span_coordinates`, ``eval.feature_span``): a rendered tangent map of the default field is
+  [H*W, 256] with rank 33 (a linear head over 32-d splat vectors, then a radial rescale), and every
+  distance is kept to float32 rounding (8.6e-7 relative on a demo view) while each Gram matrix of
+  the recursion costs 33/256 of its product in 256 dimensions. Rounding still breaks some of
+  HDBSCAN's ties (mutual reachability distances are often equal) another way, so the candidates are
+  not those of the 256 dimensions bit for bit (docs/METHOD.md section 5 has both measured).
+
 How it is computed (the candidates do not depend on it; tested against the first implementation,
 ``method="reference"``): the trees come from :mod:`h2g_points.utils.hdbscan_tree`, which builds
 hdbscan's ``generic`` single-linkage tree bit for bit with fewer passes over the n x n matrix; the
@@ -63,6 +71,47 @@ class _Leaf:
         self.tree = None  # cached HDBSCAN tree of the sample (a ClusterTree, or the reference's tuple)
         self.done = False  # too small to split again, or its tree never splits
         self.gram = None  # the sample's Gram matrix, cut from its parent's, until its tree is built
+
+
+SPAN_REL_TOL = 1e-7
+"""A direction of the features' centred covariance is kept when its standard deviation is at least this
+share of the largest one's (float32 maps carry rounding noise of ~6e-8 of their values)."""
+SPAN_MAX_SHARE = 0.75
+"""The features are moved to their span only when it has at most this share of their dimensions."""
+
+
+def span_coordinates(x: np.ndarray, chunk: int = 16384) -> np.ndarray:
+    """The rows of ``x`` [N, D] in an orthonormal basis of their own affine span, float64 [N, r]; ``x``
+    itself when the span has more than ``SPAN_MAX_SHARE`` of the D dimensions.
+
+    Every Euclidean distance between rows is kept (the dropped directions hold no variance above
+    ``SPAN_REL_TOL`` of the largest, float32 rounding), so HDBSCAN and the nearest centroids see the
+    same geometry; a rendered tangent map of the default field is [H*W, 256] in a 33-dimensional
+    span (a linear head over 32-d splat vectors, then a radial rescale), and every Gram matrix of
+    the recursion costs r/D of its product in D dimensions. The covariance and its eigenvectors are
+    computed on one BLAS thread, so the coordinates do not depend on the thread count."""
+    n, d = x.shape
+    if d < 8 or n < 2:
+        return x
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1, user_api="blas"):
+        mu = x.mean(axis=0, dtype=np.float64)
+        cov = np.zeros((d, d))
+        for lo in range(0, n, chunk):
+            b = x[lo : lo + chunk].astype(np.float64) - mu
+            cov += b.T @ b
+        w, v = np.linalg.eigh(cov)  # ascending
+        if not w[-1] > 0:
+            return x
+        keep = np.flatnonzero(w > SPAN_REL_TOL**2 * w[-1])[::-1]
+        if keep.size == 0 or keep.size > SPAN_MAX_SHARE * d:
+            return x
+        basis = np.ascontiguousarray(v[:, keep])
+        out = np.empty((n, keep.size))
+        for lo in range(0, n, chunk):
+            out[lo : lo + chunk] = (x[lo : lo + chunk].astype(np.float64) - mu) @ basis
+    return out
 
 
 def _algorithm(n: int) -> str:
@@ -282,6 +331,7 @@ def recursive_hdbscan(
     progress_desc: str | None = None,
     workers: int = 1,
     method: str = "fast",
+    span: bool = True,
 ) -> list[np.ndarray]:
     """Candidate groups of points (pixels) from recursive HDBSCAN in feature space.
 
@@ -293,7 +343,9 @@ def recursive_hdbscan(
     of one epsilon at once; with 1, everything runs here on one thread, BLAS included (the result
     does not depend on it). method: ``"fast"``
     (:mod:`h2g_points.utils.hdbscan_tree`) or ``"reference"`` (the first implementation: an
-    ``hdbscan.HDBSCAN`` fit per leaf, in this process); both give the same candidates.
+    ``hdbscan.HDBSCAN`` fit per leaf, in this process); both give the same candidates. span: the
+    features are first moved to the coordinates of their own span (:func:`span_coordinates`: the same
+    distances in fewer dimensions when the features are of low rank); False clusters them as given.
     """
     if method not in ("fast", "reference"):
         raise InputError(f"recursive_hdbscan: method expected 'fast' or 'reference', got {method!r}")
@@ -305,6 +357,8 @@ def recursive_hdbscan(
         raise InputError(f"features: expected [N, D], got shape {list(x_all.shape)}")
     if not np.all(np.isfinite(x_all)):
         raise InputError("features: expected finite values, found NaN or inf")
+    if span:
+        x_all = span_coordinates(x_all)
     if min_size < 2:
         raise InputError(f"config key 'eval.min_size': expected >= 2, got {min_size}")
     min_samples = min_size if min_samples is None else int(min_samples)
