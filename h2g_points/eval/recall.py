@@ -80,7 +80,7 @@ SPAN_MAX_SHARE = 0.75
 """The features are moved to their span only when it has at most this share of their dimensions."""
 
 
-def span_coordinates(x: np.ndarray, chunk: int = 16384) -> np.ndarray:
+def span_coordinates(x: np.ndarray, chunk: int = 2048) -> np.ndarray:
     """The rows of ``x`` [N, D] in an orthonormal basis of their own affine span, float64 [N, r]; ``x``
     itself when the span has more than ``SPAN_MAX_SHARE`` of the D dimensions.
 
@@ -98,8 +98,10 @@ def span_coordinates(x: np.ndarray, chunk: int = 16384) -> np.ndarray:
     with threadpool_limits(1, user_api="blas"):
         mu = x.mean(axis=0, dtype=np.float64)
         cov = np.zeros((d, d))
+        buf = np.empty((min(chunk, n), d))  # one buffer: fresh pages cost more than the products here
         for lo in range(0, n, chunk):
-            b = x[lo : lo + chunk].astype(np.float64) - mu
+            b = buf[: min(chunk, n - lo)]
+            np.subtract(x[lo : lo + chunk], mu, out=b)
             cov += b.T @ b
         w, v = np.linalg.eigh(cov)  # ascending
         if not w[-1] > 0:
@@ -110,7 +112,9 @@ def span_coordinates(x: np.ndarray, chunk: int = 16384) -> np.ndarray:
         basis = np.ascontiguousarray(v[:, keep])
         out = np.empty((n, keep.size))
         for lo in range(0, n, chunk):
-            out[lo : lo + chunk] = (x[lo : lo + chunk].astype(np.float64) - mu) @ basis
+            b = buf[: min(chunk, n - lo)]
+            np.subtract(x[lo : lo + chunk], mu, out=b)
+            np.matmul(b, basis, out=out[lo : lo + chunk])
     return out
 
 
