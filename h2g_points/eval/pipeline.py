@@ -121,8 +121,11 @@ class _RecallViews:
             return
         from concurrent.futures import FIRST_COMPLETED, wait
 
-        from h2g_points.eval.recall import worker_pool
+        from h2g_points.eval.recall import span_coordinates, worker_pool
 
+        if self.ec.feature_span:  # the same coordinates the worker would compute, a quarter of the bytes to send
+            h, w, d = tangent.shape
+            tangent = span_coordinates(tangent.reshape(-1, d)).reshape(h, w, -1)
         busy = [f for f in self._items if not f.done()]
         while len(busy) >= 2 * self.workers:
             wait(busy, return_when=FIRST_COMPLETED)
