@@ -123,7 +123,8 @@ class _RecallViews:
 
         from h2g_points.eval.recall import span_coordinates, worker_pool
 
-        if self.ec.feature_span:  # the same coordinates the worker would compute, a quarter of the bytes to send
+        # the span coordinates the worker would compute (the same bits), a quarter of the bytes to send
+        if self.ec.feature_span:
             h, w, d = tangent.shape
             tangent = span_coordinates(tangent.reshape(-1, d)).reshape(h, w, -1)
         busy = [f for f in self._items if not f.done()]
