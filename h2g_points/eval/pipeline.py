@@ -16,6 +16,7 @@ the work folder named by ``OUT/run.json``. Results go to ``OUT/metrics.json`` an
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from collections.abc import Callable
@@ -123,15 +124,16 @@ class _RecallViews:
 
         from h2g_points.eval.recall import span_coordinates, worker_pool
 
-        # the span coordinates the worker would compute (the same bits), a quarter of the bytes to send
-        if self.ec.feature_span:
-            h, w, d = tangent.shape
+        ec = self.ec
+        if ec.feature_span:  # the span coordinates the worker would compute (the same bits), a quarter
+            h, w, d = tangent.shape  # of the bytes to send; the worker then clusters them as given
             tangent = span_coordinates(tangent.reshape(-1, d)).reshape(h, w, -1)
+            ec = dataclasses.replace(ec, feature_span=False)
         busy = [f for f in self._items if not f.done()]
         while len(busy) >= 2 * self.workers:
             wait(busy, return_when=FIRST_COMPLETED)
             busy = [f for f in busy if not f.done()]
-        self._items.append(worker_pool(self.workers).submit(_recall, tangent, gt_masks, self.ec, seed, 1))
+        self._items.append(worker_pool(self.workers).submit(_recall, tangent, gt_masks, ec, seed, 1))
 
     def __len__(self) -> int:
         return len(self._items)

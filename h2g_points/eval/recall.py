@@ -7,7 +7,7 @@ At each epsilon every current leaf with enough pixels is clustered (``min_sample
 every accepted cluster is a candidate and a leaf for the next, smaller epsilons; generation stops at
 10,000 candidates. A leaf that HDBSCAN leaves in one piece stays a leaf (it is not added twice).
 
-Two choices of this implementation, for speed on a CPU (the paper does not say how it runs HDBSCAN
+Three choices of this implementation, for speed on a CPU (the paper does not say how it runs HDBSCAN
 on ~10^5 pixels):
 
 - HDBSCAN runs on at most ``max_points`` pixels of a leaf, a random subset drawn once per leaf (seeded);
@@ -18,7 +18,6 @@ on ~10^5 pixels):
   it is built once per leaf and each epsilon only re-selects clusters from it (``hdbscan``'s
   ``get_clusters``); the labels equal a fresh ``HDBSCAN(cluster_selection_epsilon=eps).fit`` on the
   same sample (tested).
-
 - The features are first moved to the coordinates of their own affine span
   (:func:`span_coordinates`, ``eval.feature_span``): a rendered tangent map of the default field is
   [H*W, 256] with rank 33 (a linear head over 32-d splat vectors, then a radial rescale), and every
