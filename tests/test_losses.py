@@ -191,6 +191,28 @@ def test_triplet_sampling_is_deterministic_and_handles_no_valid_triplet(forest):
         assert t.shape == (0, 3)
 
 
+def test_scene_scope_adds_the_triplets_across_trees(forest):
+    """``loss.lca_scope: scene``: the roots under one virtual root; the triplets are the rule's on
+    that tree, so k may lie in another tree of the forest (and the forest's own ones stay)."""
+    par, n = toy_parents()
+    scene = forest.under_scene_root
+    assert scene is forest.under_scene_root  # built once per forest
+    N = len(par)
+    assert scene.n_nodes == N + 1 and scene.n_leaves == n
+    assert scene.parents[:N].tolist() == [p if p >= 0 else N for p in par]
+    assert int(scene.parents[N]) == -1
+    par_scene = scene.parents.tolist()
+    observed = list(range(n))
+    trip = sample_lca_triplets(scene, torch.arange(n), 4000, torch.Generator().manual_seed(1))
+    got = {(min(i, j), max(i, j), k) for i, j, k in trip.tolist()}
+    valid = valid_triplets(par_scene, observed)
+    assert got <= valid
+    across = {t for t in got if lca(par, t[0], t[2]) is None}  # k in another tree
+    assert across and valid_triplets(par, observed) <= valid
+    single = Forest.from_parents(torch.tensor([2, 2, -1]), 2)
+    assert single.under_scene_root is single  # one root: nothing to add
+
+
 # ----------------------------------------------------------------------------------------------
 # each term does what it is for
 

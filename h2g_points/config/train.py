@@ -203,6 +203,10 @@ class LossConfig:
     once) or 'rays' (the midpoint of the root's rays, its formula)."""
     lca_triplets: int = 1024
     """Triplets sampled per batch for the LCA ordering loss."""
+    lca_scope: Literal["forest", "scene"] = "forest"
+    """Where LCA triplets come from: 'forest' (the paper: i, j and k under one tree of the image's
+    forest) or 'scene' (the roots under one virtual scene root, so that k may also lie in another
+    tree: two leaves of one root must meet deeper than a leaf of another root)."""
     euclidean_margin: float = 0.25
     """Compactness margin of the Euclidean variant: chord distance on the unit sphere (orthogonal
     leaves are 1.41 apart; 0.25 plays the part compact_margin plays in hyperbolic space)."""

@@ -5,6 +5,7 @@ the candidate LCA nodes of the triplet sampler; a torch wrapper of :class:`h2g_p
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import torch
@@ -37,6 +38,16 @@ class Forest:
     @property
     def n_nodes(self) -> int:
         return int(self.parents.numel())
+
+    @cached_property
+    def under_scene_root(self) -> Forest:
+        """The same forest with its roots made children of one virtual scene root (node ``N``), for
+        triplets across trees (``loss.lca_scope: scene``); the forest itself when it has one root."""
+        roots = self.parents < 0
+        if int(roots.sum()) < 2:
+            return self
+        par = torch.cat([torch.where(roots, self.n_nodes, self.parents), torch.tensor([-1])])
+        return Forest.from_parents(par, self.n_leaves)
 
     @property
     def leaf_roots(self) -> Tensor:

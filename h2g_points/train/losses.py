@@ -132,7 +132,8 @@ def hierarchy_loss(
     n_trip = 0
     lca = zero
     if cfg.use_lca:
-        trip = sample_lca_triplets(forest, protos.leaves, cfg.lca_triplets, generator)
+        lca_forest = forest.under_scene_root if cfg.lca_scope == "scene" else forest
+        trip = sample_lca_triplets(lca_forest, protos.leaves, cfg.lca_triplets, generator)
         n_trip = int(trip.shape[0])
         if n_trip:
             lca = lca_order_loss(protos.prototypes, trip, c, cfg.tau_lca)

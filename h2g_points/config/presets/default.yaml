@@ -81,6 +81,7 @@ loss:
   max_norm: 4.0
   root_centroid: prototypes
   lca_triplets: 1024
+  lca_scope: forest
   euclidean_margin: 0.25
   levels_weight: 0.0
   level_radii: [1.0, 0.35, 0.1]
