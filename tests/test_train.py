@@ -151,6 +151,53 @@ def test_lifted_features_are_the_weighted_mean_of_the_supervised_rays(trained):
     assert len(feats["pair_views"]) == len(scene.train_views)
 
 
+def test_lift_with_rendered_weights_is_the_transpose_of_rendering(trained):
+    """``grouping.lift_weights: rendered``: a splat's lifted vector weighs each supervised ray by the
+    splat's compositing weight in it (not the ray's normalised one); the supervised weight and the
+    (splat, leaf) pairs still count normalised rays. Against a numpy reference."""
+    import dataclasses
+
+    from h2g_points.scene import load_scene
+    from h2g_points.splats import Splats
+    from h2g_points.supervision import load_supervision
+    from h2g_points.train.field import GroupingField
+    from h2g_points.train.lift import lift_to_splats
+    from h2g_points.train.views import render_topk
+
+    scene_dir, work, cfg, _ = trained
+    w_dir = WorkDir(work)
+    scene = load_scene(scene_dir, cfg.scene)
+    splats = Splats.load(w_dir.splats_file)
+    field = GroupingField.load(work, table=True)
+    rcfg = dataclasses.replace(cfg, grouping=dataclasses.replace(cfg.grouping, lift_weights="rendered"))
+    lifted = lift_to_splats(field, splats, scene, w_dir, rcfg)
+    u = field.u.detach().numpy().astype(np.float64)
+    n, k = u.shape[0], cfg.grouping.top_k
+    weight, denom, acc = np.zeros(n), np.zeros(n), np.zeros_like(u)
+    for view in scene.train_views:
+        leaf = load_supervision(w_dir.supervision_file(view.stem)).leaf_labels
+        ids, w, alpha = (t.numpy() for t in render_topk(splats, view, top_k=k))
+        ok = (leaf >= 0) & (alpha >= cfg.grouping.min_alpha) & (ids[..., 0] >= 0)
+        ids, raw = ids[ok], np.where(ids[ok] >= 0, w[ok], 0.0).astype(np.float64)
+        w = raw / raw.sum(axis=1, keepdims=True)
+        h = (u[np.maximum(ids, 0)] * w[..., None]).sum(axis=1)
+        for j in range(k):
+            sel = ids[:, j] >= 0
+            np.add.at(weight, ids[sel, j], w[sel, j])
+            np.add.at(denom, ids[sel, j], raw[sel, j])
+            np.add.at(acc, ids[sel, j], raw[sel, j, None] * h[sel])
+    np.testing.assert_allclose(lifted.weight, weight, rtol=1e-4, atol=1e-5)
+    seen = weight > 0
+    h_lift = u.copy()
+    h_lift[seen] = acc[seen] / denom[seen, None]
+    np.testing.assert_allclose(lifted.vectors, h_lift, atol=2e-5)
+    normalised = np.load(w_dir.features_file)["lifted_u"]
+    assert np.abs(lifted.vectors[seen] - normalised[seen]).max() > 1e-3  # another weighting
+    np.testing.assert_array_equal(lifted.vectors[~seen], u[~seen].astype(np.float32))
+    pair_total = np.bincount(lifted.pair_splat, weights=lifted.pair_weight, minlength=n)
+    np.testing.assert_allclose(pair_total, weight, rtol=1e-4, atol=1e-5)
+
+
 @pytest.mark.parametrize("span", [1 << 22, 64, 7])
 def test_leaf_pairs_match_unique(span):
     """The lift's (splat, leaf) pairs by counting (in ranges of keys when ``span`` is small) equal

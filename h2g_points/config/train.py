@@ -114,6 +114,12 @@ class GroupingConfig:
     where it renders none) or 'table' (the trained per-splat vectors, the paper's field). On the
     synthetic scenes (oracle, 4 scenes) the lifted field raised 3D Completeness by 0.04-0.06 at
     every level (docs/METHOD.md)."""
+    lift_weights: Literal["normalised", "rendered"] = "normalised"
+    """The weight of ray r in splat i's lifted vector (:mod:`h2g_points.train.lift`): 'normalised'
+    (``w_ri`` scaled so that the ray's top-K sum to one, as training composites) or 'rendered' (the
+    compositing weight ``T_ri alpha_ri`` itself, the transpose of rendering: a ray on the faint rim of a
+    large splat counts for what it draws of it). The supervised weight ``W_i`` counts normalised
+    rays either way."""
     contributors: Literal["mean", "sample"] = "mean"
     """How a training ray's feature is formed from its top-K splats: 'mean' (the paper's weighted sum
     of the K vectors) or 'sample' (one of the K drawn with probability equal to its weight, so that

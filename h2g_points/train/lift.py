@@ -61,7 +61,9 @@ def lift_to_splats(field, splats, scene, work, cfg, chunk: int = 1 << 16) -> Lif
 
     g = cfg.grouping
     n, d = field.num_splats, field.splat_dim
+    rendered = g.lift_weights == "rendered"
     weight = torch.zeros(n, dtype=torch.float64)
+    denom = torch.zeros(n, dtype=torch.float64)
     acc = torch.zeros(n, d, dtype=torch.float64)
     u = field.u.detach()
     stems: list[str] = []
@@ -77,19 +79,27 @@ def lift_to_splats(field, splats, scene, work, cfg, chunk: int = 1 << 16) -> Lif
         leaf = torch.from_numpy(np.asarray(sup.leaf_labels, dtype=np.int64))
         valid = ((leaf >= 0) & (alpha >= g.min_alpha) & (ids[..., 0] >= 0)).reshape(-1)
         ids = ids.reshape(-1, g.top_k)[valid]
-        w = normalise_weights(w.reshape(-1, g.top_k)[valid], ids)
+        raw = w.reshape(-1, g.top_k)[valid]
+        w = normalise_weights(raw, ids)
         pairs.append(_leaf_pairs(ids, w, leaf.reshape(-1)[valid]))
         stems.append(view.stem)
         for lo in range(0, ids.shape[0], chunk):
             i, wi = ids[lo : lo + chunk], w[lo : lo + chunk]
             h = F.embedding_bag(i.clamp_min(0), u, per_sample_weights=wi.to(u.dtype), mode="sum").double()
-            # acc[i] += w_ri h_r and weight[i] += w_ri over every (ray, contributor); padding -> row n
+            # acc[i] += a_ri h_r, denom[i] += a_ri and weight[i] += w_ri over every (ray, contributor),
+            # a_ri = w_ri or the compositing weight (grouping.lift_weights); padding -> row n
             local, w64 = torch.where(i >= 0, i, n), wi.double()
+            ones = h.new_ones(h.shape[0], 1)
+            weight += scatter_rows(ones, local, w64, n)[:, 0]
+            if rendered:
+                w64 = torch.where(i >= 0, raw[lo : lo + chunk], 0.0).double()
+                denom += scatter_rows(ones, local, w64, n)[:, 0]
             acc += scatter_rows(h, local, w64, n)
-            weight += scatter_rows(h.new_ones(h.shape[0], 1), local, w64, n)[:, 0]
-    seen = weight > 0
+    if not rendered:
+        denom = weight
+    seen = (weight > 0) & (denom > 0)
     h_lift = u.clone()
-    h_lift[seen] = (acc[seen] / weight[seen].unsqueeze(1)).to(u.dtype)
+    h_lift[seen] = (acc[seen] / denom[seen].unsqueeze(1)).to(u.dtype)
     out = []
     for lo in range(0, n, chunk):
         out.append(field.to_tangent(field.embed(h_lift[lo : lo + chunk])))

@@ -65,8 +65,8 @@ colour: {iterations: 3000, image_scale: 0.5, ssim_weight: 0.2, lr_means: 0.00016
   eval_every: 0}
 grouping: {feature_dim: 256, curvature: 1.0, iterations: 6000, rays_per_iter: 8192, lr: 0.001, lr_final: 0.0001,
   splat_lr_scale: 10.0, warmup: 1000, weight_decay: 1.0e-06, grad_clip: 1.0, top_k: 8, min_alpha: 0.5,
-  field: lifted, contributors: mean, head: linear, splat_dim: 32, pool_per_view: 65536, init_std: 0.01,
-  variant: hyperbolic, euclidean_temperature: 0.1, checkpoint_every: 2000}
+  field: lifted, lift_weights: normalised, contributors: mean, head: linear, splat_dim: 32, pool_per_view: 65536,
+  init_std: 0.01, variant: hyperbolic, euclidean_temperature: 0.1, checkpoint_every: 2000}
 loss:
   hierarchy_weight: 0.5
   leaf_weight: 1.0
