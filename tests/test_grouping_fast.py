@@ -151,6 +151,30 @@ def test_folded_linear_head_gives_the_same_loss_and_gradients(variant):
         torch.testing.assert_close(b, a, rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.parametrize("variant", ["hyperbolic", "euclidean"])
+def test_compact_ray_tangents_are_an_isometric_copy(variant):
+    """``ray_tangent(compact=True)``: d + 1 coordinates with the norms and pairwise distances of the
+    D-dimensional tangent features (what 3D Completeness and group recall read); rays without a
+    contributor stay 0; heads without a compact copy give the D dimensions."""
+    g = torch.Generator().manual_seed(3)
+    field = GroupingField(50, feature_dim=40, splat_dim=6, head="linear", variant=variant, generator=g)
+    with torch.no_grad():
+        field.head.bias.normal_(generator=g)
+        field.u.normal_(generator=g)
+    ids = torch.randint(50, (300, 4), generator=g)
+    ids[:5] = -1
+    w = torch.rand(300, 4, generator=g)
+    full = field.ray_tangent(ids, w).double()
+    small = field.ray_tangent(ids, w, compact=True).double()
+    assert full.shape == (300, 40) and small.shape == (300, 7)
+    assert torch.all(small[:5] == 0)
+    torch.testing.assert_close(small.norm(dim=1), full.norm(dim=1), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(torch.cdist(small, small), torch.cdist(full, full), rtol=1e-5, atol=2e-6)
+    free = GroupingField(50, feature_dim=40, splat_dim=0, head="none", generator=g)
+    assert free.compact_head() is None
+    assert free.ray_tangent(ids, w, compact=True).shape == (300, 40)
+
+
 def test_scattered_row_gradient_equals_embedding_bag():
     g = torch.Generator().manual_seed(0)
     R, K, B, d = 30, 4, 50, 5

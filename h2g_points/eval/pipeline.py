@@ -38,9 +38,14 @@ from h2g_points.utils.progress import progress
 RenderFn = Callable[[object], np.ndarray]
 
 
-def default_renderer(work_dir: str | os.PathLike, top_k: int = 8) -> RenderFn:
+def default_renderer(work_dir: str | os.PathLike, top_k: int = 8, compact: bool = False) -> RenderFn:
     """Tangent maps through the trained grouping field of ``work_dir`` (the training stage's API:
-    ``GroupingField.load(work).render_tangent(camera, splats, top_k)`` -> (tangent, alpha))."""
+    ``GroupingField.load(work).render_tangent(camera, splats, top_k)`` -> (tangent, alpha)).
+
+    compact: the maps in the isometric d + 1 coordinates of the field's linear head
+    (:meth:`~h2g_points.train.field.GroupingField.compact_head`; ``eval.feature_span``): every
+    distance between pixels kept to float32 rounding, which is all that 3D Completeness and group
+    recall read, at (d + 1) / D of the bytes and of the work after rendering."""
     try:
         from h2g_points.train.field import GroupingField
     except ImportError as exc:  # until the training stage provides it
@@ -59,7 +64,7 @@ def default_renderer(work_dir: str | os.PathLike, top_k: int = 8) -> RenderFn:
 
     def render(camera) -> np.ndarray:
         with torch.no_grad():
-            t = field.render_tangent(camera, splats, top_k=top_k)
+            t = field.render_tangent(camera, splats, top_k=top_k, compact=compact)
         if isinstance(t, tuple):  # (tangent [H, W, D], alpha [H, W])
             t = t[0]
         return t.detach().cpu().numpy() if hasattr(t, "detach") else np.asarray(t)
@@ -208,7 +213,7 @@ def evaluate(
             check_export_of_work(out_dir, WorkDir(work))
         else:
             check_garfield_scene(sets, work)
-        render_fn = default_renderer(work, top_k=cfg.grouping.top_k)
+        render_fn = default_renderer(work, top_k=cfg.grouping.top_k, compact=ec.feature_span)
     from h2g_points.utils.io import check_writable, remove_stale_tmp
 
     check_writable(out_dir.root)

@@ -137,31 +137,66 @@ class GroupingField(nn.Module):
         return torch.cat(out) if out else torch.zeros(0, self.feature_dim)
 
     @torch.no_grad()
-    def ray_tangent(self, ids: torch.Tensor, weights: torch.Tensor, chunk: int = 65536) -> torch.Tensor:
-        """Tangent features of rays ``[..., K] -> [..., D]`` (rays with no contributor get zeros)."""
+    def compact_head(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """``(A [d, d+1], c [d+1])`` with ``G(h) = Q (h A + c)`` for an orthonormal basis ``Q [D, d+1]``
+        of the range of the linear head ``[W | b]`` (reduced QR in float64), or None when there is no
+        such head or ``d + 1 >= D``. ``h A + c`` is an isometric copy of ``G(h)`` (the same norm, the
+        same distances), so its tangent features (``log0`` of its projection, or its unit vector) are
+        an isometric copy of the rendered ones in d + 1 coordinates."""
+        if self.head_kind != "linear" or self.splat_dim + 1 >= self.feature_dim:
+            return None
+        W, b = self.head.weight.double(), self.head.bias.double()
+        q = torch.linalg.qr(torch.cat([W, b.unsqueeze(1)], dim=1), mode="reduced").Q  # [D, d+1]
+        return (q.T @ W).T.contiguous().float(), (q.T @ b).float()
+
+    @torch.no_grad()
+    def ray_tangent(
+        self, ids: torch.Tensor, weights: torch.Tensor, chunk: int = 65536, compact: bool = False
+    ) -> torch.Tensor:
+        """Tangent features of rays ``[..., K] -> [..., D]`` (rays with no contributor get zeros).
+
+        compact: in the d + 1 coordinates of :meth:`compact_head` where the head allows it (every
+        distance between rays the same as in the D dimensions, to float32 rounding), else ``[..., D]``."""
         shape = ids.shape[:-1]
         ids2 = ids.reshape(-1, ids.shape[-1])
         w2 = weights.reshape(-1, ids.shape[-1])
-        out = torch.zeros(ids2.shape[0], self.feature_dim)
+        head = self.compact_head() if compact else None
+        dim = self.feature_dim if head is None else int(head[1].numel())
+        out = torch.zeros(ids2.shape[0], dim)
         for i in range(0, ids2.shape[0], chunk):
-            z = self.to_tangent(self(ids2[i : i + chunk], w2[i : i + chunk]))
+            if head is None:
+                z = self.to_tangent(self(ids2[i : i + chunk], w2[i : i + chunk]))
+            else:
+                g = torch.addmm(
+                    head[1], self.aggregate(self.u, ids2[i : i + chunk], w2[i : i + chunk]), head[0]
+                )
+                z = self.to_tangent(
+                    F.normalize(g, dim=-1) if self.variant == "euclidean" else project(g, self.curvature)
+                )
             out[i : i + chunk] = z
         empty = (ids2 < 0).all(dim=1)
         out[empty] = 0
-        return out.reshape(*shape, self.feature_dim)
+        return out.reshape(*shape, dim)
 
     @torch.no_grad()
     def render_tangent(
-        self, view, splats, top_k: int = 8, width: int | None = None, height: int | None = None
+        self,
+        view,
+        splats,
+        top_k: int = 8,
+        width: int | None = None,
+        height: int | None = None,
+        compact: bool = False,
     ):
         """Render a view's tangent feature map ``[H, W, D]`` and alpha ``[H, W]`` through the splats.
 
-        ``width``/``height`` default to the view's size (intrinsics scaled accordingly).
+        ``width``/``height`` default to the view's size (intrinsics scaled accordingly). compact: the
+        map in the d + 1 isometric coordinates of :meth:`compact_head` where the head allows it.
         """
         from h2g_points.train.views import render_topk
 
         ids, weights, alpha = render_topk(splats, view, top_k=top_k, width=width, height=height)
-        return self.ray_tangent(ids, weights), alpha
+        return self.ray_tangent(ids, weights, compact=compact), alpha
 
     # -- files ---------------------------------------------------------------------------------
     def config_dict(self) -> dict:
