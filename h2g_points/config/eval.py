@@ -33,7 +33,9 @@ class EvalConfig:
     """Group recall: HDBSCAN clusters the pixels' features in the coordinates of their own span
     (:func:`h2g_points.eval.recall.span_coordinates`: every distance kept, 33 of 256 dimensions for
     the default field), not in the rendered D dimensions; the candidates then differ from ``false``
-    only where rounding breaks HDBSCAN's ties another way (docs/METHOD.md section 5)."""
+    only where rounding breaks HDBSCAN's ties another way (docs/METHOD.md section 5). The default
+    renderer then draws the maps in those coordinates directly (``render_tangent(compact=True)``),
+    which 3D Completeness reads too (the same distances to float32 rounding)."""
     min_gt_pixels: int = 30
     """Ground-truth groups with fewer pixels in a view are left out of that view's group recall."""
     views: Literal["held-out", "all"] = "held-out"
