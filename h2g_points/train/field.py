@@ -96,28 +96,39 @@ class GroupingField(nn.Module):
         w = normalise_weights(weights, ids).to(table.dtype)
         return F.embedding_bag(ids.clamp_min(0), table, per_sample_weights=w.reshape(ids.shape), mode="sum")
 
+    def _to_manifold(self, x: torch.Tensor) -> torch.Tensor:
+        """Head outputs (or an isometric copy of them) onto the hyperboloid or the unit sphere."""
+        if self.variant == "euclidean":
+            return F.normalize(x, dim=-1)
+        return project(x, self.curvature)
+
+    @torch.no_grad()
+    def _head_range_basis(self, dtype: torch.dtype | None = None) -> torch.Tensor | None:
+        """An orthonormal basis ``Q [D, d+1]`` of the range of the linear head ``[W | b]`` (reduced QR,
+        no gradient; in ``dtype``, default the head's), or None without such a head or when
+        ``d + 1 >= D`` (no smaller isometric copy)."""
+        if self.head_kind != "linear" or self.splat_dim + 1 >= self.feature_dim:
+            return None
+        Wb = torch.cat([self.head.weight, self.head.bias.unsqueeze(1)], dim=1)
+        return torch.linalg.qr(Wb if dtype is None else Wb.to(dtype), mode="reduced").Q
+
     def embed(self, h: torch.Tensor) -> torch.Tensor:
         """Head and projection: ``[..., d] -> [..., D+1]`` (Lorentz) or ``[..., D]`` (unit sphere)."""
         if self.head is not None:
             h = self.head(h)
-        if self.variant == "euclidean":
-            return F.normalize(h, dim=-1)
-        return project(h, self.curvature)
+        return self._to_manifold(h)
 
     def loss_features(self, h: torch.Tensor) -> torch.Tensor:
         """What the losses see for ray features ``h [B, d]``: :meth:`embed` of an isometric copy of
         ``G(h)`` (``[B, d+2]`` or ``[B, d+1]`` with a linear head and ``d + 1 < D``, see the module
         docstring; otherwise exactly :meth:`embed`). Inner products, norms and therefore every loss
         value equal those of ``embed(h)`` up to rounding."""
-        if self.head_kind != "linear" or self.splat_dim + 1 >= self.feature_dim:
+        q = self._head_range_basis()
+        if q is None:
             return self.embed(h)
         lin = self.head
-        with torch.no_grad():  # an orthonormal basis of the head's range; no gradient through QR
-            q = torch.linalg.qr(torch.cat([lin.weight, lin.bias.unsqueeze(1)], dim=1), mode="reduced").Q
         g = torch.addmm(q.transpose(0, 1) @ lin.bias, h, (q.transpose(0, 1) @ lin.weight).transpose(0, 1))
-        if self.variant == "euclidean":
-            return F.normalize(g, dim=-1)
-        return project(g, self.curvature)
+        return self._to_manifold(g)
 
     def forward(self, ids: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
         return self.embed(self.aggregate(self.u, ids, weights))
@@ -143,10 +154,10 @@ class GroupingField(nn.Module):
         such head or ``d + 1 >= D``. ``h A + c`` is an isometric copy of ``G(h)`` (the same norm, the
         same distances), so its tangent features (``log0`` of its projection, or its unit vector) are
         an isometric copy of the rendered ones in d + 1 coordinates."""
-        if self.head_kind != "linear" or self.splat_dim + 1 >= self.feature_dim:
+        q = self._head_range_basis(torch.float64)
+        if q is None:
             return None
         W, b = self.head.weight.double(), self.head.bias.double()
-        q = torch.linalg.qr(torch.cat([W, b.unsqueeze(1)], dim=1), mode="reduced").Q  # [D, d+1]
         return (q.T @ W).T.contiguous().float(), (q.T @ b).float()
 
     @torch.no_grad()
@@ -170,9 +181,7 @@ class GroupingField(nn.Module):
                 g = torch.addmm(
                     head[1], self.aggregate(self.u, ids2[i : i + chunk], w2[i : i + chunk]), head[0]
                 )
-                z = self.to_tangent(
-                    F.normalize(g, dim=-1) if self.variant == "euclidean" else project(g, self.curvature)
-                )
+                z = self.to_tangent(self._to_manifold(g))
             out[i : i + chunk] = z
         empty = (ids2 < 0).all(dim=1)
         out[empty] = 0

@@ -63,7 +63,7 @@ def lift_to_splats(field, splats, scene, work, cfg, chunk: int = 1 << 16) -> Lif
     n, d = field.num_splats, field.splat_dim
     rendered = g.lift_weights == "rendered"
     weight = torch.zeros(n, dtype=torch.float64)
-    denom = torch.zeros(n, dtype=torch.float64)
+    denom = torch.zeros(n, dtype=torch.float64) if rendered else weight  # the lift's denominator
     acc = torch.zeros(n, d, dtype=torch.float64)
     u = field.u.detach()
     stems: list[str] = []
@@ -95,8 +95,6 @@ def lift_to_splats(field, splats, scene, work, cfg, chunk: int = 1 << 16) -> Lif
                 w64 = torch.where(i >= 0, raw[lo : lo + chunk], 0.0).double()
                 denom += scatter_rows(ones, local, w64, n)[:, 0]
             acc += scatter_rows(h, local, w64, n)
-    if not rendered:
-        denom = weight
     seen = (weight > 0) & (denom > 0)
     h_lift = u.clone()
     h_lift[seen] = (acc[seen] / denom[seen].unsqueeze(1)).to(u.dtype)
