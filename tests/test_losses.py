@@ -23,6 +23,7 @@ from h2g_points.train.losses import (
     hierarchy_loss,
     lca_order_loss,
     leaf_angle_loss,
+    leaf_floor_loss,
     max_norm_loss,
     root_angle_loss,
     sample_lca_triplets,
@@ -258,6 +259,34 @@ def test_max_norm_loss():
     s = L.exp0(v, c)  # distances 1, 5, 7 from the origin
     assert float(max_norm_loss(s, c, 4.0)) == pytest.approx((1.0 + 9.0) / 3, rel=1e-9)
     assert float(max_norm_loss(s, c, 8.0)) == 0.0
+
+
+def test_leaf_floor_loss_and_its_gradient_through_the_fused_terms(forest):
+    c = 1.0
+    v = torch.tensor([[0.5, 0, 0], [0, 2.0, 0], [0, 0, 1.0]], dtype=torch.float64)
+    p = L.exp0(v, c)  # prototypes 0.5, 2 and 1 from the origin
+    assert float(leaf_floor_loss(p, c, 1.5)) == pytest.approx((1.0 + 0.25) / 3, rel=1e-9)
+    assert float(leaf_floor_loss(p, c, 0.4)) == 0.0
+    # inside the objective: the term on the batch's prototypes, its weight, and a float64 gradcheck of
+    # the hand-written backward (the floor's gradient reaches the rays through the prototypes)
+    par, n = toy_parents()
+    u, labels = arranged_features(par, n, 2, 3, seed=3, noise=0.3)
+    u = 0.3 * u  # prototypes near the origin, below the floor
+    base = LossConfig(lca_triplets=0, use_compact=False)
+    cfg = dataclasses.replace(base, min_norm=1.0, min_norm_weight=0.7)
+    s = L.project(u, c)
+    t0, _ = hierarchy_loss(s, labels, forest, base, c)
+    t1, parts = hierarchy_loss(s, labels, forest, cfg, c)
+    want = leaf_floor_loss(batch_prototypes(s, labels, c).prototypes, c, 1.0)
+    assert float(want) > 0.05
+    torch.testing.assert_close(parts["floor"], want)
+    torch.testing.assert_close(t1, t0 + 0.7 * want)
+    assert torch.autograd.gradcheck(
+        lambda u: hierarchy_loss(L.project(u, c), labels, forest, cfg, c)[0],
+        (u.clone().requires_grad_(True),),
+        eps=1e-6,
+        atol=1e-6,
+    )
 
 
 # ----------------------------------------------------------------------------------------------

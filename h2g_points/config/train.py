@@ -204,6 +204,12 @@ class LossConfig:
     """Max-norm regulariser: penalise ``ReLU(|log0(s)| - max_norm)^2``, the distance from the origin.
     Trained toy features sit at radius ~1.5-2.5, so 4 only stops drift; it also keeps space
     coordinates below sinh(4) ~ 27 at c = 1, where float32 pairwise angles stay accurate."""
+    min_norm: float = 0.0
+    """Leaf floor, not in the paper: penalise ``ReLU(min_norm - |log0(p_l)|)^2`` of every observed leaf
+    prototype (weight ``min_norm_weight``), so that a leaf sits on the same shell whatever the depth
+    of its tree (a wall that is a tree of one node included). 0 (off) is the paper's objective."""
+    min_norm_weight: float = 1.0
+    """Weight of the leaf floor (outside hierarchy_weight, as the max-norm term); only with min_norm > 0."""
     root_centroid: Literal["prototypes", "rays"] = "prototypes"
     """Root centroid: 'prototypes' (midpoint of leaf prototypes, the paper's text; every leaf counts
     once) or 'rays' (the midpoint of the root's rays, its formula)."""
@@ -244,6 +250,8 @@ class LossConfig:
             "norm_weight",
             "compact_margin",
             "max_norm",
+            "min_norm",
+            "min_norm_weight",
             "euclidean_margin",
             "levels_weight",
         ):

@@ -144,6 +144,12 @@ def max_norm_loss(s: Tensor, c=1.0, max_norm: float = 4.0) -> Tensor:
     return F.relu(lorentz.distance0(s, c) - max_norm).square().mean()
 
 
+def leaf_floor_loss(prototypes: Tensor, c=1.0, min_norm: float = 0.0) -> Tensor:
+    """``L_floor``: mean over leaf prototypes ``[M, D+1]`` of ``ReLU(min_norm - |log0(p_l)|)^2``: every
+    leaf at least ``min_norm`` from the origin, whatever the depth of its tree (not in the paper)."""
+    return F.relu(min_norm - lorentz.distance0(prototypes, c)).square().mean()
+
+
 def _parts(ref: Tensor, **values) -> dict[str, Tensor]:
     out = {}
     for k, v in values.items():

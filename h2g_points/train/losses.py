@@ -16,7 +16,9 @@ Terms (each a function here, combined by :func:`hierarchy_loss`):
 - ``L_comp`` (:func:`compactness_loss`): ``ReLU(d(s_r, sg(p_{y_r})) - epsilon)^2``;
 - ``L_LCA`` (:func:`lca_order_loss`): softmax ranking of ``d_o(i,j)`` above ``d_o(i,k)``, ``d_o(j,k)``
   for triplets from :func:`sample_lca_triplets`;
-- ``L_norm`` (:func:`max_norm_loss`): ``ReLU(|log0(s_r)| - max_norm)^2``.
+- ``L_norm`` (:func:`max_norm_loss`): ``ReLU(|log0(s_r)| - max_norm)^2``;
+- ``L_floor`` (:func:`leaf_floor_loss`, not in the paper, off by default): ``ReLU(min_norm -
+  |log0(p_l)|)^2`` over the observed leaf prototypes.
 
 Leaf labels are relabelled to the observed set internally, so every loss is invariant to a
 permutation of leaf ids (with the forest permuted alike). A term with nothing to compare (one observed
@@ -51,6 +53,7 @@ from h2g_points.train.loss_terms import (
     compactness_loss,
     lca_order_loss,
     leaf_angle_loss,
+    leaf_floor_loss,
     max_norm_loss,
     root_angle_loss,
 )
@@ -65,6 +68,7 @@ __all__ = [
     "sample_lca_triplets",
     "lca_order_loss",
     "max_norm_loss",
+    "leaf_floor_loss",
     "hierarchy_loss",
     "euclidean_loss",
 ]
@@ -137,6 +141,9 @@ def hierarchy_loss(
         n_trip = int(trip.shape[0])
         if n_trip:
             lca = lca_order_loss(protos.prototypes, trip, c, cfg.tau_lca)
+    floor = zero
+    if cfg.min_norm > 0:
+        floor = leaf_floor_loss(protos.prototypes, c, cfg.min_norm)
     levels = zero
     if cfg.levels_weight > 0:
         from h2g_points.train.loss_levels import level_ball_loss
@@ -144,7 +151,7 @@ def hierarchy_loss(
         levels = level_ball_loss(s, leaf_labels, forest, float(c), cfg.level_radii, cfg.level_separations)
     hier = cfg.leaf_weight * leaf + cfg.root_weight * root + cfg.compact_weight * comp + cfg.lca_weight * lca
     hier = hier + cfg.levels_weight * levels
-    total = cfg.hierarchy_weight * hier + cfg.norm_weight * norm
+    total = cfg.hierarchy_weight * hier + cfg.norm_weight * norm + cfg.min_norm_weight * floor
     if s.requires_grad and not total.requires_grad:  # every term 0: keep backward() working
         total = total + _zero(s)
     n_roots = int(torch.unique(forest.leaf_roots[protos.leaves.cpu()]).numel())
@@ -155,6 +162,7 @@ def hierarchy_loss(
         compact=comp,
         lca=lca,
         norm=norm,
+        floor=floor,
         levels=levels,
         total=total,
         n_leaves=protos.leaves.numel(),
