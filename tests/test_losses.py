@@ -272,7 +272,7 @@ def test_leaf_floor_loss_and_its_gradient_through_the_fused_terms(forest):
     par, n = toy_parents()
     u, labels = arranged_features(par, n, 2, 3, seed=3, noise=0.3)
     u = 0.3 * u  # prototypes near the origin, below the floor
-    base = LossConfig(lca_triplets=0, use_compact=False)
+    base = LossConfig(lca_triplets=0, use_compact=False, min_norm=0.0)
     cfg = dataclasses.replace(base, min_norm=1.0, min_norm_weight=0.7)
     s = L.project(u, c)
     t0, _ = hierarchy_loss(s, labels, forest, base, c)
@@ -339,7 +339,12 @@ def test_total_combines_the_parts_with_the_weights(forest):
     u, labels = arranged_features(par, n, 5, 8, seed=2, noise=0.4)
     s = L.project(u)
     cfg = LossConfig(
-        max_norm=1.0, compact_margin=0.05, hierarchy_weight=0.5, leaf_weight=1.3, norm_weight=0.2
+        max_norm=1.0,
+        compact_margin=0.05,
+        hierarchy_weight=0.5,
+        leaf_weight=1.3,
+        norm_weight=0.2,
+        min_norm_weight=0.6,
     )
     total, parts = hierarchy_loss(s, labels, forest, cfg, 1.0, torch.Generator().manual_seed(0))
     assert all(isinstance(v, torch.Tensor) and v.dim() == 0 and not v.requires_grad for v in parts.values())
@@ -352,9 +357,10 @@ def test_total_combines_the_parts_with_the_weights(forest):
             + cfg.lca_weight * parts["lca"]
         )
         + cfg.norm_weight * parts["norm"]
+        + cfg.min_norm_weight * parts["floor"]
     )
     torch.testing.assert_close(total.detach(), want)
-    assert all(float(parts[k]) > 0 for k in ("leaf", "root", "compact", "lca", "norm"))
+    assert all(float(parts[k]) > 0 for k in ("leaf", "root", "compact", "lca", "norm", "floor"))
     assert float(parts["n_leaves"]) == n and float(parts["n_roots"]) == 3
     assert float(parts["n_triplets"]) == cfg.lca_triplets
     # the ablations: a switched-off term is 0 and leaves the total
@@ -405,6 +411,7 @@ def test_fused_objective_equals_the_separate_terms(forest, dtype):
         compact=compactness_loss(s, pr, c, cfg.compact_margin),
         lca=lca_order_loss(pr.prototypes, trip, c, cfg.tau_lca),
         norm=max_norm_loss(s, c, cfg.max_norm),
+        floor=leaf_floor_loss(pr.prototypes, c, cfg.min_norm),
     )
     for k, v in sep.items():
         assert float(v.detach()) > 0, k
@@ -418,6 +425,7 @@ def test_fused_objective_equals_the_separate_terms(forest, dtype):
             + cfg.lca_weight * sep["lca"]
         )
         + cfg.norm_weight * sep["norm"]
+        + cfg.min_norm_weight * sep["floor"]
     )
     want.backward()
     torch.testing.assert_close(ua.grad, ub.grad, **tol)
@@ -425,7 +433,7 @@ def test_fused_objective_equals_the_separate_terms(forest, dtype):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_edge_cases_give_zero_not_nan(forest, dtype):
-    cfg = LossConfig(max_norm=10.0)
+    cfg = LossConfig(max_norm=10.0, min_norm=0.0)  # the floor has its own test
     g = torch.Generator().manual_seed(0)
 
     def run(labels, u=None):

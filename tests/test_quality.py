@@ -58,20 +58,21 @@ def _mean(chain: dict, step: str) -> float:
 def test_chain_keeps_the_supervision(chain):
     steps = ("2d_tree", "ray_ball", "splat_ball", "tree_node", "level_any", "level_same")
     m = {s: _mean(chain, s) for s in steps}
-    # measured 2026-12-16 (this scene, seed 0, one thread): 2d_tree 0.660, ray_ball 0.833,
-    # splat_ball 0.819, tree_node 0.781, level_any 0.747, level_same 0.690, table_ball 0.283
+    # measured 2026-12-25 (this scene, seed 0, one thread; the leaf floor loss.min_norm = 2): 2d_tree
+    # 0.659, ray_ball 0.859, splat_ball 0.875, tree_node 0.821, level_any 0.794, level_same 0.741,
+    # table_ball 0.448 (without the floor: 0.659, 0.830, 0.821, 0.792, 0.751, 0.710, 0.286)
     assert m["2d_tree"] > 0.62, m
-    assert m["ray_ball"] > 0.78, m
-    assert m["splat_ball"] > 0.77, m  # the lifted features
-    assert m["tree_node"] > 0.73, m
-    assert m["level_any"] > 0.70, m
-    assert m["level_same"] > 0.64, m
+    assert m["ray_ball"] > 0.82, m
+    assert m["splat_ball"] > 0.83, m  # the lifted features
+    assert m["tree_node"] > 0.78, m
+    assert m["level_any"] > 0.75, m
+    assert m["level_same"] > 0.70, m
     # the trained per-splat vectors alone keep far less: the reason for lifting
-    assert m["splat_ball"] > 2.0 * _mean(chain, "table_ball"), m
+    assert m["splat_ball"] > 1.7 * _mean(chain, "table_ball"), m
 
 
 def test_named_levels_count_like_the_scene(chain):
-    # measured: 7, 16, 20 groups against the ground truth's 5, 8, 17
+    # measured: 6, 11, 22 groups against the ground truth's 5, 8, 17 (8, 11, 19 without the floor)
     gt = list(chain["gt_groups"].values())
     got = chain["exported_groups"]
     for k, (g, e) in enumerate(zip(gt, got)):

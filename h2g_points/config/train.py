@@ -204,12 +204,14 @@ class LossConfig:
     """Max-norm regulariser: penalise ``ReLU(|log0(s)| - max_norm)^2``, the distance from the origin.
     Trained toy features sit at radius ~1.5-2.5, so 4 only stops drift; it also keeps space
     coordinates below sinh(4) ~ 27 at c = 1, where float32 pairwise angles stay accurate."""
-    min_norm: float = 0.0
+    min_norm: float = 2.0
     """Leaf floor, not in the paper: penalise ``ReLU(min_norm - |log0(p_l)|)^2`` of every observed leaf
     prototype (weight ``min_norm_weight``), so that a leaf sits on the same shell whatever the depth
-    of its tree (a wall that is a tree of one node included). 0 (off) is the paper's objective."""
+    of its tree. Without it the leaves of one-node trees (walls, floor) stay near the origin (radius
+    ~1.0 against ~1.5 for objects) and so near everything. 0 (off) is the paper's objective; 2.0 was
+    chosen on the synthetic presets against 1.5, 2.5 and 3.0 (docs/METHOD.md section 3)."""
     min_norm_weight: float = 1.0
-    """Weight of the leaf floor (outside hierarchy_weight, as the max-norm term); only with min_norm > 0."""
+    """Weight of the leaf floor (outside hierarchy_weight, as the max-norm term): 1.0 against 0.3 and 3."""
     root_centroid: Literal["prototypes", "rays"] = "prototypes"
     """Root centroid: 'prototypes' (midpoint of leaf prototypes, the paper's text; every leaf counts
     once) or 'rays' (the midpoint of the root's rays, its formula)."""

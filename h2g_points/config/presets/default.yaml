@@ -79,7 +79,7 @@ loss:
   tau_lca: 0.5
   compact_margin: 0.25
   max_norm: 4.0
-  min_norm: 0.0
+  min_norm: 2.0
   min_norm_weight: 1.0
   root_centroid: prototypes
   lca_triplets: 1024
