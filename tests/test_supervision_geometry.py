@@ -28,6 +28,7 @@ from h2g_points.supervision.proposals3d import (
     segment_splats,
     split_by_segments,
     straddling,
+    support_tree,
     top_level_map,
 )
 
@@ -238,6 +239,51 @@ def test_segmentation_keeps_the_table_with_what_stands_on_it_apart_from_a_free_o
             for s in np.unique(lab[lab >= 0]):
                 assert len(np.unique(top[lab == s])) == 1
     assert seg.info["cpu_seconds"] < 30
+
+
+@pytest.mark.parametrize("grounded", [True, False])
+def test_a_table_over_a_tucked_chair_stays_a_root(grounded):
+    """The support tree of a table (top at 0.7 on legs to the floor) over a chair tucked under it
+    (seat at 0.44 on legs): a piece hanging below the table top (an apron, right above the seat)
+    links to the chair's back, which stands on the seat, so the table's object stands on the seat.
+    The table reaches the floor, so with ``floor`` it stays a root."""
+    rng = np.random.default_rng(0)
+    jitter = lambda p: p + rng.normal(scale=0.002, size=p.shape)  # noqa: E731
+    top = jitter(grid(-0.5, 0.5, -0.3, 0.3, 0.025, 0.7))
+    seat = jitter(grid(0.2, 0.6, -0.2, 0.2, 0.025, 0.44))
+    floor = jitter(grid(-1.0, 1.0, -1.0, 1.0, 0.05))
+    table_legs = jitter(
+        np.concatenate([box(x, y, 0.0, 0.02, 0.02, 0.68, 0.02) for x in (-0.45, 0.45) for y in (-0.25, 0.25)])
+    )
+    chair_legs = jitter(
+        np.concatenate([box(x, y, 0.0, 0.02, 0.02, 0.42, 0.02) for x in (0.23, 0.57) for y in (-0.17, 0.17)])
+    )
+    apron = jitter(box(0.4, 0.0, 0.6, 0.1, 0.1, 0.08, 0.02))  # hangs below the top, above the seat
+    back = jitter(box(0.4, 0.0, 0.45, 0.1, 0.1, 0.1, 0.02))  # stands on the seat, touches the apron
+    parts = [floor, top, seat, table_legs, chair_legs, apron, back]
+    xyz = np.concatenate(parts)
+    which = np.concatenate([np.full(len(p), i) for i, p in enumerate(parts)])
+    fine = np.full(len(xyz), -1, np.int64)
+    for c, k in enumerate((3, 4, 5, 6)):  # clusters: table legs, chair legs, apron, back
+        fine[which == k] = c
+    adjacency = [set(), set(), {3}, {2}]  # the apron and the back link
+    up = np.array([0.0, 0.0, 1.0])
+    inner = [
+        {"members": np.flatnonzero(which == 1), "normal": up},
+        {"members": np.flatnonzero(which == 2), "normal": up},
+    ]
+    local = np.full(len(xyz), 0.025)
+    tree = support_tree(
+        xyz, inner, fine, adjacency, up, local, 3.0, floor=np.flatnonzero(which == 0) if grounded else None
+    )
+    objects = tree["objects"]
+    assert (objects[which == 5] == 0).all() and (objects[which == 3] == 0).all()  # apron, legs: the table's
+    assert (objects[which == 4] == 1).all()  # the chair's legs hang below its seat
+    if grounded:
+        assert sorted(tree["roots"]) == [0, 1]  # two groups: the table, the chair
+        assert not np.isin(tree["group_members"][1], np.flatnonzero(which == 1)).any()
+    else:  # the rule before: the table is the seat's child, one group holds both
+        assert tree["roots"] == [1] and np.isin(np.flatnonzero(which == 1), tree["group_members"][1]).all()
 
 
 @pytest.mark.parametrize("n", [0, 1, 3, 50])

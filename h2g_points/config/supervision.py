@@ -158,6 +158,11 @@ class SupervisionConfig:
     """Support surfaces inside a group (a table top): the smallest as a fraction of the group; 0: none."""
     geometry_max_planes: int = 8
     """Support planes of the whole cloud: at most this many."""
+    geometry_grounded_roots: bool = True
+    """Support tree: a surface whose object (itself and what hangs below it) reaches a floor (an
+    up-facing surface bounding the scene) stands on that floor and is a root, never the child of
+    another inner surface it happens to touch (a table whose top touches the seat of a chair tucked
+    under it). False: any surface may be a child (the rule before 2026-12-25)."""
     containment: float = 0.8
     """A mask's parent is the smallest larger proposal containing more than this fraction of it."""
     closing_kernel: int = 5

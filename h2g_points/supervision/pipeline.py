@@ -58,6 +58,7 @@ _GEOMETRY_3D_KEYS = (
     "geometry_max_planes",
     "geometry_dense",
     "geometry_border_reach",
+    "geometry_grounded_roots",
 )
 
 

@@ -32,7 +32,8 @@ the view's proposals (:func:`segment_masks`). scipy only (KD-trees, sparse graph
    object (partition ``supported``; what hangs alone: ``hanging``). A cluster *stands on* a surface
    when it touches it from above inside the footprint, or links to a cluster standing on it and lies
    above it and inside its footprint; a surface whose object stands on another surface is that
-   one's child. A root surface's group -- its object, what stands on it and its children's groups
+   one's child, unless its object reaches the floor (``geometry_grounded_roots``: a table over a
+   chair tucked under it stands on the floor, not on the chair's seat). A root surface's group -- its object, what stands on it and its children's groups
    (a table with everything on it) -- is a segment of the top level (partition ``top``); the other
    clusters at the largest factor are the rest of it; deeper groups are ``support_group_<depth>``.
 6. **Scene groups.** Top-level segments that touch no bounding surface and link to each other are
@@ -494,7 +495,11 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
     tree = None
     if inner:
         adj = cluster_adjacency(xyz[off], local[off], fine[off], factors[-1])
-        tree = support_tree(xyz, inner, fine, adj, up, local, factors[-1])
+        floor = None
+        if cfg.geometry_grounded_roots and up is not None:
+            ups = [p["members"] for p in planes if p["bounding"] and abs(float(p["normal"] @ up)) > UP_COS]
+            floor = np.concatenate(ups) if ups else None
+        tree = support_tree(xyz, inner, fine, adj, up, local, factors[-1], floor=floor)
 
     # 4. the top level: room surfaces, the largest support groups, the other clusters
     top = np.full(N, -1, np.int64)
@@ -646,6 +651,7 @@ def support_tree(
     up: np.ndarray,
     local: np.ndarray,
     factor: float,
+    floor: np.ndarray | None = None,
 ):
     """What stands on and hangs below every inner support surface.
 
@@ -659,7 +665,10 @@ def support_tree(
     them inside the surface's footprint (the convex hull of its splats in the plane, grown by
     FOOTPRINT_MARGIN spacings); it *hangs below* it (a table's legs) when it touches it, lies below
     and at least HANG_FRAC of it lies inside the footprint. A surface whose object (itself and what
-    hangs below it) stands on another surface is that surface's child. Returns ``objects`` int64 [N]
+    hangs below it) stands on another surface is that surface's child, unless it touches a splat of
+    ``floor`` (indices of the scene's up-facing bounding surfaces; None: no such test): then it stands
+    on the floor and is a root (a table touching the seat of a chair tucked under it is not the
+    chair's child). Returns ``objects`` int64 [N]
     (surface k and what hangs below it: k), ``group_members`` (per surface: its object, what stands
     on it and the groups of its child surfaces), ``roots`` and ``layers`` (surfaces by depth).
     """
@@ -717,9 +726,20 @@ def support_tree(
     for c in range(n_c):
         if owner[c] >= 0:
             objects[fine_of[c]] = owner[c]
-    # surface i is a child of surface j when its object stands on j (the highest such j)
+    # surface i is a child of surface j when its object stands on j (the highest such j), unless
+    # its object reaches the floor
+    grounded = np.zeros(n_s, bool)
+    if floor is not None and floor.size:
+        floor_tree = cKDTree(xyz[floor])
+        for i in range(n_s):
+            pts = np.flatnonzero(objects == i)
+            reach = factor * local[pts]
+            d, _ = floor_tree.query(xyz[pts], k=1, distance_upper_bound=float(reach.max()))
+            grounded[i] = bool((d <= reach).any())
     parent = np.full(n_s, -1, np.int64)
     for i in range(n_s):
+        if grounded[i]:
+            continue
         on = plane_stands[i].copy()
         for c in np.flatnonzero(owner == i):
             on |= stands[c]

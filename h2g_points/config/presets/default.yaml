@@ -50,6 +50,7 @@ supervision:
   geometry_plane_min_frac: 0.02
   geometry_inner_min_frac: 0.15
   geometry_max_planes: 8
+  geometry_grounded_roots: true
   containment: 0.8
   closing_kernel: 5
   min_leaf_area: 64
