@@ -241,12 +241,13 @@ def test_segmentation_keeps_the_table_with_what_stands_on_it_apart_from_a_free_o
     assert seg.info["cpu_seconds"] < 30
 
 
-@pytest.mark.parametrize("grounded", [True, False])
-def test_a_table_over_a_tucked_chair_stays_a_root(grounded):
+@pytest.mark.parametrize("rule", ["floor", "footprint", "none"])
+def test_a_table_over_a_tucked_chair_stays_a_root(rule):
     """The support tree of a table (top at 0.7 on legs to the floor) over a chair tucked under it
     (seat at 0.44 on legs): a piece hanging below the table top (an apron, right above the seat)
     links to the chair's back, which stands on the seat, so the table's object stands on the seat.
-    The table reaches the floor, so with ``floor`` it stays a root."""
+    The table reaches the floor, so with ``floor`` it stays a root; its top lies mostly outside the
+    seat's footprint, so with ``child_within`` too."""
     rng = np.random.default_rng(0)
     jitter = lambda p: p + rng.normal(scale=0.002, size=p.shape)  # noqa: E731
     top = jitter(grid(-0.5, 0.5, -0.3, 0.3, 0.025, 0.7))
@@ -274,12 +275,20 @@ def test_a_table_over_a_tucked_chair_stays_a_root(grounded):
     ]
     local = np.full(len(xyz), 0.025)
     tree = support_tree(
-        xyz, inner, fine, adjacency, up, local, 3.0, floor=np.flatnonzero(which == 0) if grounded else None
+        xyz,
+        inner,
+        fine,
+        adjacency,
+        up,
+        local,
+        3.0,
+        floor=np.flatnonzero(which == 0) if rule == "floor" else None,
+        child_within=0.5 if rule == "footprint" else 0.0,
     )
     objects = tree["objects"]
     assert (objects[which == 5] == 0).all() and (objects[which == 3] == 0).all()  # apron, legs: the table's
     assert (objects[which == 4] == 1).all()  # the chair's legs hang below its seat
-    if grounded:
+    if rule != "none":
         assert sorted(tree["roots"]) == [0, 1]  # two groups: the table, the chair
         assert not np.isin(tree["group_members"][1], np.flatnonzero(which == 1)).any()
     else:  # the rule before: the table is the seat's child, one group holds both

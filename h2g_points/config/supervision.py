@@ -163,6 +163,11 @@ class SupervisionConfig:
     up-facing surface bounding the scene) stands on that floor and is a root, never the child of
     another inner surface it happens to touch (a table whose top touches the seat of a chair tucked
     under it). False: any surface may be a child (the rule before 2026-12-25)."""
+    geometry_child_within: float = 0.5
+    """Support tree: a surface is another's child only when at least this fraction of its own splats
+    lie inside the other's footprint (as for anything standing on a surface); 0: no test (the rule
+    before 2026-12-25, under which a piece of a table top became the child of a chair's seat below
+    it through a cluster linked to the chair's back)."""
     containment: float = 0.8
     """A mask's parent is the smallest larger proposal containing more than this fraction of it."""
     closing_kernel: int = 5
@@ -240,6 +245,7 @@ class SupervisionConfig:
             "geometry_fill_holes",
             "geometry_plane_min_frac",
             "geometry_inner_min_frac",
+            "geometry_child_within",
         ):
             if not 0.0 <= getattr(self, key) <= 1.0:
                 raise bad(key, "a number in [0, 1]", getattr(self, key))

@@ -59,6 +59,7 @@ _GEOMETRY_3D_KEYS = (
     "geometry_dense",
     "geometry_border_reach",
     "geometry_grounded_roots",
+    "geometry_child_within",
 )
 
 

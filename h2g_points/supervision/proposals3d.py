@@ -33,7 +33,8 @@ the view's proposals (:func:`segment_masks`). scipy only (KD-trees, sparse graph
    when it touches it from above inside the footprint, or links to a cluster standing on it and lies
    above it and inside its footprint; a surface whose object stands on another surface is that
    one's child, unless its object reaches the floor (``geometry_grounded_roots``: a table over a
-   chair tucked under it stands on the floor, not on the chair's seat). A root surface's group -- its object, what stands on it and its children's groups
+   chair tucked under it stands on the floor, not on the chair's seat) or less than
+   ``geometry_child_within`` of the surface lies inside the other's footprint. A root surface's group -- its object, what stands on it and its children's groups
    (a table with everything on it) -- is a segment of the top level (partition ``top``); the other
    clusters at the largest factor are the rest of it; deeper groups are ``support_group_<depth>``.
 6. **Scene groups.** Top-level segments that touch no bounding surface and link to each other are
@@ -499,7 +500,9 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
         if cfg.geometry_grounded_roots and up is not None:
             ups = [p["members"] for p in planes if p["bounding"] and abs(float(p["normal"] @ up)) > UP_COS]
             floor = np.concatenate(ups) if ups else None
-        tree = support_tree(xyz, inner, fine, adj, up, local, factors[-1], floor=floor)
+        tree = support_tree(
+            xyz, inner, fine, adj, up, local, factors[-1], floor=floor, child_within=cfg.geometry_child_within
+        )
 
     # 4. the top level: room surfaces, the largest support groups, the other clusters
     top = np.full(N, -1, np.int64)
@@ -652,6 +655,7 @@ def support_tree(
     local: np.ndarray,
     factor: float,
     floor: np.ndarray | None = None,
+    child_within: float = 0.0,
 ):
     """What stands on and hangs below every inner support surface.
 
@@ -668,7 +672,8 @@ def support_tree(
     hangs below it) stands on another surface is that surface's child, unless it touches a splat of
     ``floor`` (indices of the scene's up-facing bounding surfaces; None: no such test): then it stands
     on the floor and is a root (a table touching the seat of a chair tucked under it is not the
-    chair's child). Returns ``objects`` int64 [N]
+    chair's child), and unless less than ``child_within`` of its own splats lie inside the other's
+    footprint (a table top is not the child of a small seat below it). Returns ``objects`` int64 [N]
     (surface k and what hangs below it: k), ``group_members`` (per surface: its object, what stands
     on it and the groups of its child surfaces), ``roots`` and ``layers`` (surfaces by depth).
     """
@@ -714,10 +719,14 @@ def support_tree(
                     stands[b, j] = True
                     todo.append(b)
     plane_stands = np.zeros((n_s, n_s), bool)  # surface i's own splats stand on surface j
+    plane_within = np.ones((n_s, n_s))  # the fraction of surface i's splats inside j's footprint
     for i, p in enumerate(inner):
         for j in range(n_s):
             if i != j:
                 plane_stands[i, j] = relation(p["members"], j)[0]
+                if child_within > 0:
+                    normal, c0, basis, inside, _, _ = frames[j]
+                    plane_within[i, j] = float(np.mean(inside((xyz[p["members"]] - c0) @ basis)))
     # the object of a surface: its splats and the fine clusters hanging below it (the first of several)
     objects = np.full(N, -1, np.int64)
     owner = np.array([int(np.flatnonzero(h)[0]) if h.any() else -1 for h in hangs], np.int64)
@@ -743,6 +752,7 @@ def support_tree(
         on = plane_stands[i].copy()
         for c in np.flatnonzero(owner == i):
             on |= stands[c]
+        on &= plane_within[i] >= child_within
         on[i] = False
         if on.any():
             cands = np.flatnonzero(on)

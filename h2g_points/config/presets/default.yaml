@@ -51,6 +51,7 @@ supervision:
   geometry_inner_min_frac: 0.15
   geometry_max_planes: 8
   geometry_grounded_roots: true
+  geometry_child_within: 0.5
   containment: 0.8
   closing_kernel: 5
   min_leaf_area: 64
