@@ -281,6 +281,8 @@ def test_leaf_floor_loss_and_its_gradient_through_the_fused_terms(forest):
     assert float(want) > 0.05
     torch.testing.assert_close(parts["floor"], want)
     torch.testing.assert_close(t1, t0 + 0.7 * want)
+    _, parts_rays = hierarchy_loss(s, labels, forest, dataclasses.replace(cfg, floor_on="rays"), c)
+    torch.testing.assert_close(parts_rays["floor"], leaf_floor_loss(s, c, 1.0))  # every ray instead
     assert torch.autograd.gradcheck(
         lambda u: hierarchy_loss(L.project(u, c), labels, forest, cfg, c)[0],
         (u.clone().requires_grad_(True),),

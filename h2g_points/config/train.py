@@ -210,6 +210,9 @@ class LossConfig:
     of its tree. Without it the leaves of one-node trees (walls, floor) stay near the origin (radius
     ~1.0 against ~1.5 for objects) and so near everything. 0 (off) is the paper's objective; 2.0 was
     chosen on the synthetic presets against 1.5, 2.5 and 3.0 (docs/METHOD.md section 3)."""
+    floor_on: Literal["prototypes", "rays"] = "prototypes"
+    """What the leaf floor holds off the origin: the batch's leaf prototypes (the default) or every
+    ray (``ReLU(min_norm - |log0(s_r)|)^2`` over the batch)."""
     min_norm_weight: float = 1.0
     """Weight of the leaf floor (outside hierarchy_weight, as the max-norm term): 1.0 against 0.3 and 3."""
     root_centroid: Literal["prototypes", "rays"] = "prototypes"

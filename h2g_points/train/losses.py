@@ -143,7 +143,7 @@ def hierarchy_loss(
             lca = lca_order_loss(protos.prototypes, trip, c, cfg.tau_lca)
     floor = zero
     if cfg.min_norm > 0:
-        floor = leaf_floor_loss(protos.prototypes, c, cfg.min_norm)
+        floor = leaf_floor_loss(s if cfg.floor_on == "rays" else protos.prototypes, c, cfg.min_norm)
     levels = zero
     if cfg.levels_weight > 0:
         from h2g_points.train.loss_levels import level_ball_loss

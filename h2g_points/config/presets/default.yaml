@@ -82,6 +82,7 @@ loss:
   compact_margin: 0.25
   max_norm: 4.0
   min_norm: 2.0
+  floor_on: prototypes
   min_norm_weight: 1.0
   root_centroid: prototypes
   lca_triplets: 1024
