@@ -34,8 +34,9 @@ the view's proposals (:func:`segment_masks`). scipy only (KD-trees, sparse graph
    above it and inside its footprint; a surface whose object stands on another surface is that
    one's child, unless its object reaches the floor (``geometry_grounded_roots``: a table over a
    chair tucked under it stands on the floor, not on the chair's seat) or less than
-   ``geometry_child_within`` of the surface lies inside the other's footprint. A root surface's group -- its object, what stands on it and its children's groups
-   (a table with everything on it) -- is a segment of the top level (partition ``top``); the other
+   ``geometry_child_within`` of the surface lies inside the other's footprint. A root surface's
+   group -- its object, what stands on it and its children's groups (a table with everything on
+   it) -- is a segment of the top level (partition ``top``); the other
    clusters at the largest factor are the rest of it; deeper groups are ``support_group_<depth>``.
 6. **Scene groups.** Top-level segments that touch no bounding surface and link to each other are
    joined (partition ``scene``: two bricks with tools across them, on a white table the splats do
@@ -725,7 +726,7 @@ def support_tree(
             if i != j:
                 plane_stands[i, j] = relation(p["members"], j)[0]
                 if child_within > 0:
-                    normal, c0, basis, inside, _, _ = frames[j]
+                    _, c0, basis, inside, _, _ = frames[j]
                     plane_within[i, j] = float(np.mean(inside((xyz[p["members"]] - c0) @ basis)))
     # the object of a surface: its splats and the fine clusters hanging below it (the first of several)
     objects = np.full(N, -1, np.int64)
@@ -738,13 +739,11 @@ def support_tree(
     # surface i is a child of surface j when its object stands on j (the highest such j), unless
     # its object reaches the floor
     grounded = np.zeros(n_s, bool)
-    if floor is not None and floor.size:
-        floor_tree = cKDTree(xyz[floor])
-        for i in range(n_s):
-            pts = np.flatnonzero(objects == i)
-            reach = factor * local[pts]
-            d, _ = floor_tree.query(xyz[pts], k=1, distance_upper_bound=float(reach.max()))
-            grounded[i] = bool((d <= reach).any())
+    if floor is not None and floor.size:  # the touch test of _grounded, per surface's object
+        on_floor = np.full(N, -1, np.int64)
+        on_floor[floor] = 0
+        touched = _grounded(xyz, objects, on_floor, local, factor)
+        grounded[: touched.size] = touched
     parent = np.full(n_s, -1, np.int64)
     for i in range(n_s):
         if grounded[i]:

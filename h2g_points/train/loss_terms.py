@@ -145,8 +145,9 @@ def max_norm_loss(s: Tensor, c=1.0, max_norm: float = 4.0) -> Tensor:
 
 
 def leaf_floor_loss(prototypes: Tensor, c=1.0, min_norm: float = 0.0) -> Tensor:
-    """``L_floor``: mean over leaf prototypes ``[M, D+1]`` of ``ReLU(min_norm - |log0(p_l)|)^2``: every
-    leaf at least ``min_norm`` from the origin, whatever the depth of its tree (not in the paper)."""
+    """``L_floor``: mean over points ``[M, D+1]`` (the leaf prototypes, or the rays with
+    ``loss.floor_on: rays``) of ``ReLU(min_norm - |log0(p)|)^2``: every leaf at least ``min_norm``
+    from the origin, whatever the depth of its tree (not in the paper)."""
     return F.relu(min_norm - lorentz.distance0(prototypes, c)).square().mean()
 
 

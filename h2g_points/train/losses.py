@@ -17,8 +17,8 @@ Terms (each a function here, combined by :func:`hierarchy_loss`):
 - ``L_LCA`` (:func:`lca_order_loss`): softmax ranking of ``d_o(i,j)`` above ``d_o(i,k)``, ``d_o(j,k)``
   for triplets from :func:`sample_lca_triplets`;
 - ``L_norm`` (:func:`max_norm_loss`): ``ReLU(|log0(s_r)| - max_norm)^2``;
-- ``L_floor`` (:func:`leaf_floor_loss`, not in the paper, off by default): ``ReLU(min_norm -
-  |log0(p_l)|)^2`` over the observed leaf prototypes.
+- ``L_floor`` (:func:`leaf_floor_loss`, not in the paper; ``loss.min_norm: 0`` turns it off):
+  ``ReLU(min_norm - |log0(p_l)|)^2`` over the observed leaf prototypes (or every ray, ``floor_on``).
 
 Leaf labels are relabelled to the observed set internally, so every loss is invariant to a
 permutation of leaf ids (with the forest permuted alike). A term with nothing to compare (one observed
@@ -85,7 +85,7 @@ def hierarchy_loss(
     """The paper's objective for one image's batch of rays -> ``(total, parts)``.
 
     ``total = hierarchy_weight * (leaf_weight L_leaf + root_weight L_root + compact_weight L_comp
-    + lca_weight L_LCA) + norm_weight L_norm``.
+    + lca_weight L_LCA) + norm_weight L_norm + min_norm_weight L_floor``.
 
     How "the hierarchy loss is weighted by 0.5" reads: the paper's overall objective is
     ``sum_t lambda_t L_t`` with, in its appendix, "hierarchy loss weighted by 0.5" next to
@@ -96,7 +96,8 @@ def hierarchy_loss(
     max-norm regulariser "does not define hierarchy relations" and stays outside with its own weight.
 
     A term whose ``use_*`` flag is off is skipped (reported as 0), as is the norm term when
-    ``norm_weight`` is 0. ``parts`` holds detached scalars: ``leaf, root, compact, lca, norm, total``
+    ``norm_weight`` is 0 and the floor when ``min_norm`` is 0. ``parts`` holds detached scalars:
+    ``leaf, root, compact, lca, norm, floor, levels, total``
     and the counts ``n_leaves, n_roots, n_triplets``. ``s [B, D+1]`` on the hyperboloid of curvature
     ``c``; ``leaf_labels [B]`` in ``0..L-1``. The terms share one split of ``s`` and one float64
     matrix of ray-prototype dot products that also yields the prototypes (see :func:`_fused`); the
