@@ -4,6 +4,7 @@ splats, geometric proposals, descriptors and the cues' bookkeeping in supervise_
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -293,6 +294,131 @@ def test_a_table_over_a_tucked_chair_stays_a_root(rule):
         assert not np.isin(tree["group_members"][1], np.flatnonzero(which == 1)).any()
     else:  # the rule before: the table is the seat's child, one group holds both
         assert tree["roots"] == [1] and np.isin(np.flatnonzero(which == 1), tree["group_members"][1]).all()
+
+
+@pytest.mark.parametrize("through", [True, False])
+def test_a_chairs_back_through_its_seat_is_part_of_the_chair(through):
+    """A chair whose back posts run on into its rear legs (one cluster, through the seat's rear
+    edge) and whose front legs hang below the seat: with ``through`` the back and rear legs belong
+    to the seat's object like the front legs; without, that cluster stands on nothing and hangs
+    below nothing, so it is no part of the chair's group."""
+    rng = np.random.default_rng(0)
+    jitter = lambda p: p + rng.normal(scale=0.002, size=p.shape)  # noqa: E731
+    seat = jitter(grid(-0.2, 0.2, -0.2, 0.2, 0.025, 0.45))
+    front = jitter(np.concatenate([box(0.17, y, 0.0, 0.02, 0.02, 0.43, 0.02) for y in (-0.17, 0.17)]))
+    back = jitter(np.concatenate([box(-0.17, y, 0.0, 0.02, 0.02, 0.95, 0.02) for y in (-0.17, 0.17)]))
+    back = np.concatenate([back, jitter(grid(-0.17, 0.17, 0.75, 0.95, 0.025, -0.19, "x"))])
+    parts = [seat, front, back]
+    xyz = np.concatenate(parts)
+    which = np.concatenate([np.full(len(p), i) for i, p in enumerate(parts)])
+    fine = np.where(which == 0, -1, which - 1).astype(np.int64)  # clusters: front legs, back + rear legs
+    up = np.array([0.0, 0.0, 1.0])
+    inner = [{"members": np.flatnonzero(which == 0), "normal": up}]
+    local = np.full(len(xyz), 0.025)
+    tree = support_tree(xyz, inner, fine, [set(), set()], up, local, 3.0, through=through)
+    objects = tree["objects"]
+    assert (objects[which == 1] == 0).all()  # the front legs hang below the seat either way
+    members = tree["group_members"][0]
+    back_in = np.isin(np.flatnonzero(which == 2), members)
+    assert back_in.all() if through else not back_in.any()
+
+
+def room_with_walls(rng):
+    """A floor (z = 0), two walls meeting in a corner (x = 2, y = 2) and a box on the floor.
+    Labels: 0 floor, 1 wall x, 2 wall y, 3 box."""
+    parts = [
+        grid(-2.0, 2.0, -2.0, 2.0, 0.05),
+        grid(-2.0, 2.0, 0.0, 1.5, 0.05, 2.0, "x"),
+        grid(-2.0, 2.0, 0.0, 1.5, 0.05, 2.0, "y"),
+        box(-0.5, -0.5, 0.0, 0.2, 0.2, 0.4, 0.025),
+    ]
+    xyz = np.concatenate(parts)
+    xyz += rng.normal(scale=0.002, size=xyz.shape)
+    return xyz, np.concatenate([np.full(len(p), i) for i, p in enumerate(parts)])
+
+
+@pytest.mark.parametrize("walls", ["joined", "apart"])
+def test_a_rooms_walls_are_one_segment_or_one_each(walls):
+    """'joined': the room's two walls are one segment of 'room' (the floor another) and each wall
+    a segment of 'room_planes'; 'apart': one segment per wall and no 'room_planes'."""
+    rng = np.random.default_rng(3)
+    xyz, truth = room_with_walls(rng)
+    cams = [
+        Cam((r * np.cos(a), r * np.sin(a), 1.2), (1.0, 1.0, 0.6))
+        for r in (0.8, 1.2)
+        for a in np.linspace(0, 6, 6)
+    ]
+    seg = segment_splats(
+        splats_from_points(xyz, 0.03), cams, geometry_cfg(f"supervision.geometry_walls={walls}")
+    )
+    room = seg.labels[seg.names.index("room")]
+    assert sum(p["bounding"] for p in seg.info["planes"]) == 3
+    label = [np.bincount(room[truth == k][room[truth == k] >= 0]).argmax() for k in (0, 1, 2)]
+    assert all((room[truth == k] == label[k]).mean() > 0.9 for k in (0, 1, 2))
+    assert (label[1] == label[2]) == (walls == "joined") and label[0] != label[1]
+    assert (room[truth == 3] >= 0).mean() < 0.05  # the box is no part of the room
+    if walls == "joined":
+        planes = seg.labels[seg.names.index("room_planes")]
+        assert np.median(planes[truth == 1]) != np.median(planes[truth == 2])
+    else:
+        assert "room_planes" not in seg.names
+
+
+def quarter_turned(cam: Cam) -> Cam:
+    """The same camera with its photo stored a quarter turn off: image right is world down."""
+    R = cam.cam_from_world[:3, :3]
+    R2 = np.stack([R[1], -R[0], R[2]])
+    cam.cam_from_world = np.eye(4)
+    cam.cam_from_world[:3, :3] = R2
+    cam.cam_from_world[:3, 3] = -R2 @ cam.center
+    cam.world_from_cam = np.linalg.inv(cam.cam_from_world)
+    return cam
+
+
+@pytest.mark.parametrize("rule", ["floor", "image"])
+def test_up_from_a_floor_when_the_photos_are_a_quarter_turn_off(rule):
+    """Photos stored a quarter turn off (the tumbler's): their image up is horizontal, no bounding
+    surface faces it; with ``geometry_up: floor`` up is the image axis that the floor faces (image
+    left here), so the floor is a floor and the two walls are joined."""
+    rng = np.random.default_rng(3)
+    xyz, truth = room_with_walls(rng)
+    cams = [
+        quarter_turned(Cam((r * np.cos(a), r * np.sin(a), 1.2), (1.0, 1.0, 0.6)))
+        for r in (0.8, 1.2)
+        for a in np.linspace(0, 6, 6)
+    ]
+    cfg = geometry_cfg(f"supervision.geometry_up={rule}", "supervision.geometry_walls=joined")
+    seg = segment_splats(splats_from_points(xyz, 0.03), cams, cfg)
+    room = seg.labels[seg.names.index("room")]
+    joined = room[truth == 1][0] == room[truth == 2][0]
+    if rule == "floor":
+        assert seg.info["up_from"] == "image left" and np.dot(seg.info["up"], [0, 0, 1]) > 0.9
+        assert joined and room[truth == 0][0] != room[truth == 1][0]
+    else:  # the image up is horizontal: the surfaces facing it are taken for floors
+        assert seg.info["up_from"] == "image up" and abs(np.dot(seg.info["up"], [0, 0, 1])) < 0.5
+
+
+def test_the_scatter_before_a_bounding_wall_joins_it():
+    """_room_shell: a sparse splat inside the wall's footprint joins it when it lies within ``band``
+    of its own spacing in front of the wall (the cameras' side) or anywhere behind it; one farther
+    in front, or beside the footprint, does not; one near two surfaces joins the nearer."""
+    from h2g_points.supervision.proposals3d import _room_shell
+
+    wall = grid(-1.0, 1.0, 0.0, 1.0, 0.05, 2.0, "x")  # the wall x = 2, facing -x
+    floor = grid(-1.0, 2.0, -1.0, 1.0, 0.05)  # z = 0
+    cand = np.array([[1.9, 0.0, 0.5], [1.5, 0.0, 0.5], [2.3, 0.2, 0.5], [1.9, 3.0, 0.5], [1.95, 0.5, 0.03]])
+    xyz = np.concatenate([wall, floor, cand])
+    nw, nf = len(wall), len(floor)
+    bounding = [
+        {"members": np.arange(nw), "normal": np.array([1.0, 0.0, 0.0]), "offset": -2.0},
+        {"members": np.arange(nw, nw + nf), "normal": np.array([0.0, 0.0, 1.0]), "offset": 0.0},
+    ]
+    room = np.concatenate([np.zeros(nw), np.ones(nf), -np.ones(len(cand))]).astype(np.int64)
+    local = np.full(len(xyz), 0.05)
+    local[nw + nf :] = 0.2  # the candidates' own spacings
+    cameras = np.array([[0.0, 0.0, 1.0], [0.5, -0.5, 1.2]])
+    _room_shell(xyz, np.arange(nw + nf, len(xyz)), bounding, room, local, cameras, 1.0)
+    assert room[nw + nf :].tolist() == [0, -1, 0, -1, 1]
 
 
 @pytest.mark.parametrize("n", [0, 1, 3, 50])
@@ -594,3 +720,16 @@ def test_run_fits_the_splats_before_the_supervision_that_sees_them(tmp_path):
     assert t_splats < min(t_sup) and max(t_sup) < work.features_file.stat().st_mtime_ns
     assert json.loads(work.meta_file.read_text())["supervision"]["cues"]["splats"]
     assert out.hierarchy_json.exists()
+
+
+def test_every_setting_the_3d_segmentation_reads_keys_its_cache():
+    """The cached segments3d.npz is reused only while its settings are the same: each geometry
+    setting segment_splats reads must be part of that key (else a changed setting reuses a stale
+    segmentation)."""
+    import re
+
+    import h2g_points.supervision.proposals3d as p3
+    from h2g_points.supervision.pipeline import _GEOMETRY_3D_KEYS
+
+    read = set(re.findall(r"cfg\.(geometry_\w+)", Path(p3.__file__).read_text()))
+    assert read and read <= set(_GEOMETRY_3D_KEYS), sorted(read - set(_GEOMETRY_3D_KEYS))

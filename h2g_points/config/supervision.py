@@ -150,6 +150,33 @@ class SupervisionConfig:
     room's). 0 (the default): none join. On DTU scan37 the border is a halo of white table around
     the bricks: with the export's default ``level_scope: both`` the coarse foreground group reaches
     0.899 at 0 and 0.853 at 2 (docs/METHOD.md section 2); the synthetic scenes do not change."""
+    geometry_up: Literal["floor", "image"] = "floor"
+    """3D segmentation: world up is the cameras' image up (minus their mean image-down axis:
+    'image'), or the first of image up, left, right and down that a surface bounding the scene faces
+    as a floor ('floor': photos stored a quarter turn off, as the tumbler's are; there 'image' put
+    up 87 degrees from the table's normal). The synthetic scenes and DTU scan37: the same up."""
+    geometry_merge_pieces: float = 0.3
+    """Support surfaces inside: two in one plane are one surface when at least this fraction of the
+    smaller lies inside the larger's footprint (a table top cut in two by what stands on it); 0: off.
+    On synthetic tabletop seed 2 (two pieces, two roots) the tabletop's 3 seeds: 3D Completeness
+    0.719 -> 0.753 (docs/METHOD.md section 2)."""
+    geometry_through: bool = True
+    """Support tree: a cluster that touches a surface, lies inside its footprint and reaches both
+    above and below it (a chair's back and rear legs, one piece through the seat's edge) is part of
+    the surface's object, as what hangs below it is; False: such a cluster is a segment of its own.
+    Measured with the room's rules (docs/METHOD.md section 2, builtin, 3 seeds, any level / same
+    level / 3D Completeness): tabletop 0.705 / 0.629 / 0.697 -> 0.717 / 0.644 / 0.719."""
+    geometry_room_shell: float = 1.0
+    """3D segmentation: a sparse splat (one that ``geometry_dense`` leaves out) off every surface,
+    inside a bounding surface's footprint and within this many of its own spacings in front of it
+    (or anywhere behind it), joins that surface (the scatter of splats before a textureless wall);
+    0: off. Builtin tabletop, 3 seeds (docs/METHOD.md section 2): coarse groups 18.7 -> 14.7, any
+    level 0.627 -> 0.638."""
+    geometry_walls: Literal["apart", "joined"] = "joined"
+    """3D segmentation: the bounding surfaces that do not face up or down (a room's walls) are one
+    segment ('joined', each wall still a proposal of its own below it; only in a room with a floor)
+    or one each ('apart'). Builtin tabletop with the room shell, 3 seeds: coarse groups 14.7 -> 8.3
+    (the truth: 5), best exported group at any level 0.638 -> 0.705 (docs/METHOD.md section 2)."""
     geometry_plane_tol: float = 1.0
     """Support planes: inlier distance in spacings."""
     geometry_plane_min_frac: float = 0.02
@@ -246,6 +273,7 @@ class SupervisionConfig:
             "geometry_plane_min_frac",
             "geometry_inner_min_frac",
             "geometry_child_within",
+            "geometry_merge_pieces",
         ):
             if not 0.0 <= getattr(self, key) <= 1.0:
                 raise bad(key, "a number in [0, 1]", getattr(self, key))
@@ -253,6 +281,8 @@ class SupervisionConfig:
             raise bad("geometry_radii", "a non-empty list of positive numbers", self.geometry_radii)
         if not self.geometry_border_reach >= 0:
             raise bad("geometry_border_reach", "a number >= 0", self.geometry_border_reach)
+        if not self.geometry_room_shell >= 0:
+            raise bad("geometry_room_shell", "a number >= 0", self.geometry_room_shell)
         if self.geometry_dense < 0:
             raise bad("geometry_dense", "a number >= 0", self.geometry_dense)
         if self.geometry_max_planes < 0:

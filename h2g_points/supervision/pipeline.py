@@ -60,6 +60,11 @@ _GEOMETRY_3D_KEYS = (
     "geometry_border_reach",
     "geometry_grounded_roots",
     "geometry_child_within",
+    "geometry_room_shell",
+    "geometry_walls",
+    "geometry_through",
+    "geometry_up",
+    "geometry_merge_pieces",
 )
 
 

@@ -73,6 +73,9 @@ STAND_FRAC = 0.8
 plane lies above (below) it."""
 HANG_FRAC = 0.8
 """... and hangs below it when this fraction of it lies inside the surface's footprint."""
+THROUGH_FRAC = 0.1
+"""A cluster passes through a support surface when this fraction of its splats off the plane lies on
+either side of it (``geometry_through``)."""
 FOOTPRINT_MARGIN = 3.0
 """A surface's footprint: the convex hull of its splats in its plane, grown by this many spacings."""
 TOUCH_POINTS = 3
@@ -157,12 +160,47 @@ def cloud_spacing(
 
 def up_direction(views) -> np.ndarray | None:
     """World 'up' from the cameras: minus their mean image-down axis (None when they disagree)."""
-    downs = [np.asarray(v.cam_from_world, np.float64)[1, :3] for v in views]  # row 1 of R: cam y in world
-    if not downs:
-        return None
-    m = np.mean(downs, axis=0)
-    n = float(np.linalg.norm(m))
-    return None if n < 0.5 else -m / n
+    ups = image_ups(views)
+    return ups[0][1] if ups and ups[0][0] == "image up" else None
+
+
+def image_ups(views) -> list[tuple[str, np.ndarray]]:
+    """The candidates for world 'up' from the cameras' image axes, in order: minus their mean
+    image-down axis (photos held upright), the mean image-left and image-right axes (photos stored
+    a quarter turn off, as a phone held upright may write them), the mean image-down axis; each
+    only when the cameras agree on it (the mean unit axis at least 0.5 long)."""
+    if not views:
+        return []
+    rot = np.array([np.asarray(v.cam_from_world, np.float64)[:3, :3] for v in views])
+    out = []
+    for name, axis, sign in (
+        ("image up", 1, -1.0),
+        ("image left", 0, -1.0),
+        ("image right", 0, 1.0),
+        ("image down", 1, 1.0),
+    ):
+        m = sign * rot[:, axis].mean(axis=0)
+        n = float(np.linalg.norm(m))
+        if n >= 0.5:
+            out.append((name, m / n))
+    return out
+
+
+def choose_up(views, bounding: list[dict], cameras: np.ndarray) -> tuple[np.ndarray | None, str]:
+    """World 'up' and where it came from: the first of :func:`image_ups` that a surface bounding the
+    scene faces, with the cameras on its facing side (a floor); without such a floor, the cameras'
+    image up (or None)."""
+    ups = image_ups(views)
+    for name, u in ups:
+        for p in bounding:
+            n = (
+                p["normal"]
+                if float(np.mean(cameras @ p["normal"] + p["offset"] > 0)) >= 0.5
+                else -p["normal"]
+            )
+            if float(n @ u) > UP_COS:
+                return u, name
+    return (ups[0][1], "image up") if ups and ups[0][0] == "image up" else (None, "none")
 
 
 def radius_components(xyz: np.ndarray, radius: float) -> np.ndarray:
@@ -422,7 +460,6 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
     idx = np.flatnonzero(use)
     s = cloud_spacing(xyz[idx], rng) if idx.size else 1.0
     idx = idx[sc[idx].max(axis=1) <= HUGE_FOOTPRINT * s]
-    up = up_direction(views)
     cameras = np.array([np.asarray(v.center, np.float64) for v in views]).reshape(-1, 3)
     n_use = int(idx.size)
     factors = sorted(cfg.geometry_radii)
@@ -448,8 +485,14 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
     )
     for p in planes:
         p["bounding"] = bounds_scene(p, xyz, idx, tol, local, cameras)
+    bounding = [q for q in planes if q["bounding"]]
+    up, up_from = (
+        choose_up(views, bounding, cameras)
+        if cfg.geometry_up == "floor"
+        else (up_direction(views), "image up")
+    )
     room = np.full(N, -1, np.int64)
-    for k, p in enumerate(q for q in planes if q["bounding"]):
+    for k, p in enumerate(bounding):
         room[p["members"]] = k
     off_room = idx[room[idx] < 0]
 
@@ -483,6 +526,10 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
             support[free] = len(kept)
             kept.append(p)
     inner = kept
+    if cfg.geometry_merge_pieces > 0 and len(inner) > 1:
+        inner = _merge_pieces(xyz, inner, local, cfg.geometry_merge_pieces)
+        for k, p in enumerate(inner):
+            support[p["members"]] = k
 
     # 3. clusters of what is off every support surface; what stands on or hangs below each surface.
     # Only densely sampled splats are clustered: a textureless surface (a white table) is often a
@@ -490,6 +537,19 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
     dense = np.ones(N, bool)
     if cfg.geometry_dense > 0:
         dense = local <= cfg.geometry_dense * s
+    if cfg.geometry_room_shell > 0 and bounding:
+        # that scatter in front of (or behind) a bounding surface is the surface's own
+        shell = idx[(room[idx] < 0) & (support[idx] < 0) & ~dense[idx]]
+        _room_shell(xyz, shell, bounding, room, local, cameras, cfg.geometry_room_shell)
+    plane_room = None
+    if cfg.geometry_walls == "joined" and up is not None:
+        walls = [k for k, p in enumerate(bounding) if abs(float(p["normal"] @ up)) <= UP_COS]
+        floors = len(bounding) - len(walls)
+        if len(walls) > 1 and floors:  # a room's walls are one segment; each stays a proposal below it
+            plane_room = room.copy()
+            room = np.where(np.isin(room, walls[1:]), walls[0], room)
+            _, inv = np.unique(room, return_inverse=True)
+            room = np.where(room >= 0, inv.reshape(-1) - int((room < 0).any()), -1)
     off = idx[(room[idx] < 0) & (support[idx] < 0) & dense[idx]]
     fine = np.full(N, -1, np.int64)
     if off.size:
@@ -502,7 +562,16 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
             ups = [p["members"] for p in planes if p["bounding"] and abs(float(p["normal"] @ up)) > UP_COS]
             floor = np.concatenate(ups) if ups else None
         tree = support_tree(
-            xyz, inner, fine, adj, up, local, factors[-1], floor=floor, child_within=cfg.geometry_child_within
+            xyz,
+            inner,
+            fine,
+            adj,
+            up,
+            local,
+            factors[-1],
+            floor=floor,
+            child_within=cfg.geometry_child_within,
+            through=cfg.geometry_through,
         )
 
     # 4. the top level: room surfaces, the largest support groups, the other clusters
@@ -518,6 +587,9 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
         top[rest] = np.where(comp >= 0, comp + k, -1)
     names = ["room", "top"]
     parts = [room, top]
+    if plane_room is not None:
+        names.append("room_planes")
+        parts.append(plane_room)
     grounded = _grounded(xyz, top, room, local, factors[-1])
     scene_groups = _joined_tops(xyz, top, grounded, dense & (room < 0), local, factors[-1])
     if scene_groups is not None:
@@ -571,6 +643,7 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
         "used": n_use,
         "spacing": s,
         "up": None if up is None else up.tolist(),
+        "up_from": up_from if up is not None else "none",
         "planes": [
             {"size": int(p["members"].size), "bounding": bool(p["bounding"]), "normal": p["normal"].tolist()}
             for p in planes
@@ -581,6 +654,75 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
         "cpu_seconds": time.process_time() - t0,
     }
     return Segmentation3D(labels=labels, names=names, info=info)
+
+
+def _merge_pieces(xyz, inner: list[dict], local, overlap: float) -> list[dict]:
+    """Inner support surfaces that are pieces of one (a table top that what stands on it cuts in
+    two): in one plane (normals within NORMAL_COS, each piece's splats within their plane tolerance
+    of the other's plane, by the median) and with at least ``overlap`` of the smaller piece inside the
+    larger's footprint. Returns the surfaces with such pieces joined (the larger piece's plane)."""
+    n = len(inner)
+    parent = list(range(n))
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    order = sorted(range(n), key=lambda i: -inner[i]["members"].size)
+    for a_pos, a in enumerate(order):
+        pa = inner[a]
+        ma = pa["members"]
+        c0 = xyz[ma].mean(axis=0)
+        basis = plane_basis(pa["normal"])
+        inside = None
+        for b in order[a_pos + 1 :]:
+            pb = inner[b]
+            mb = pb["members"]
+            if abs(float(pa["normal"] @ pb["normal"])) < NORMAL_COS:
+                continue
+            if np.median(np.abs(xyz[mb] @ pa["normal"] + pa["offset"]) / local[mb]) > 1.0:
+                continue
+            if inside is None:
+                inside = _footprint((xyz[ma] - c0) @ basis, FOOTPRINT_MARGIN * float(np.median(local[ma])))
+            if float(np.mean(inside((xyz[mb] - c0) @ basis))) >= overlap:
+                parent[find(b)] = find(a)
+    groups: dict[int, list[int]] = {}
+    for i in range(n):
+        groups.setdefault(find(i), []).append(i)
+    out = []
+    for root in sorted(groups, key=lambda r: min(groups[r])):
+        members = np.concatenate([inner[i]["members"] for i in groups[root]])
+        out.append({**inner[root], "members": members})
+    return out
+
+
+def _room_shell(xyz, cand, bounding, room, local, cameras, band: float) -> None:
+    """The candidates ``cand`` (sparse splats off every surface) inside a bounding surface's footprint
+    and within ``band`` of their own spacings in front of it (on the cameras' side), or anywhere
+    behind it, join that surface in ``room`` (in place; the nearest surface when several)."""
+    if cand.size == 0:
+        return
+    best = np.full(cand.size, np.inf)
+    owner = np.full(cand.size, -1, np.int64)
+    for k, p in enumerate(bounding):
+        sd = xyz[cand] @ p["normal"] + p["offset"]
+        if cameras.shape[0] and float(np.mean(cameras @ p["normal"] + p["offset"] > 0)) < 0.5:
+            sd = -sd  # positive: the cameras' side
+        near = sd <= band * local[cand]
+        if not near.any():
+            continue
+        m = p["members"]
+        c0 = xyz[m].mean(axis=0)
+        basis = plane_basis(p["normal"])
+        inside = _footprint((xyz[m] - c0) @ basis, FOOTPRINT_MARGIN * float(np.median(local[m])))
+        ok = np.zeros(cand.size, bool)
+        ok[near] = inside((xyz[cand[near]] - c0) @ basis)
+        ok &= np.abs(sd) < best
+        best[ok] = np.abs(sd[ok])
+        owner[ok] = k
+    room[cand[owner >= 0]] = owner[owner >= 0]
 
 
 def _grounded(xyz, top, room, local, factor) -> np.ndarray:
@@ -657,6 +799,7 @@ def support_tree(
     factor: float,
     floor: np.ndarray | None = None,
     child_within: float = 0.0,
+    through: bool = False,
 ):
     """What stands on and hangs below every inner support surface.
 
@@ -674,7 +817,11 @@ def support_tree(
     ``floor`` (indices of the scene's up-facing bounding surfaces; None: no such test): then it stands
     on the floor and is a root (a table touching the seat of a chair tucked under it is not the
     chair's child), and unless less than ``child_within`` of its own splats lie inside the other's
-    footprint (a table top is not the child of a small seat below it). Returns ``objects`` int64 [N]
+    footprint (a table top is not the child of a small seat below it). With ``through``, a cluster
+    that touches a surface, lies HANG_FRAC inside its footprint and reaches both above and below it
+    (THROUGH_FRAC of its splats off the plane on each side: a chair's back and rear legs, one
+    piece through the seat's edge) belongs to the surface's object as what hangs below it does.
+    Returns ``objects`` int64 [N]
     (surface k and what hangs below it: k), ``group_members`` (per surface: its object, what stands
     on it and the groups of its child surfaces), ``roots`` and ``layers`` (surfaces by depth).
     """
@@ -707,7 +854,8 @@ def support_tree(
         n_off = max(int((np.abs(h) > tol).sum()), 1)  # splats off the plane (not its edge)
         above, below = float((h > tol).sum()) / n_off, float((h < -tol).sum()) / n_off
         within = float(np.mean(inside((xyz[pts] - c0) @ basis)))
-        return (above >= STAND_FRAC and within >= 0.5), (below >= STAND_FRAC and within >= HANG_FRAC)
+        hang = below >= STAND_FRAC or (through and min(above, below) >= THROUGH_FRAC)
+        return (above >= STAND_FRAC and within >= 0.5), (hang and within >= HANG_FRAC)
 
     rel = np.array([[relation(pts, j) for j in range(n_s)] for pts in fine_of], bool).reshape(n_c, n_s, 2)
     stands, hangs = rel[..., 0].copy(), rel[..., 1]

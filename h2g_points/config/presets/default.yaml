@@ -46,6 +46,11 @@ supervision:
   geometry_radii: [1.5, 2.0, 3.0]
   geometry_dense: 4.0
   geometry_border_reach: 0.0
+  geometry_up: floor
+  geometry_merge_pieces: 0.3
+  geometry_through: true
+  geometry_room_shell: 1.0
+  geometry_walls: joined
   geometry_plane_tol: 1.0
   geometry_plane_min_frac: 0.02
   geometry_inner_min_frac: 0.15
