@@ -183,8 +183,13 @@ class SupervisionConfig:
     """Support planes of the whole cloud: the smallest plane as a fraction of the splats."""
     geometry_inner_min_frac: float = 0.15
     """Support surfaces inside a group (a table top): the smallest as a fraction of the group; 0: none."""
-    geometry_max_planes: int = 8
-    """Support planes of the whole cloud: at most this many."""
+    geometry_max_planes: int = 12
+    """Support planes of the whole cloud: at most this many. 8 (the default until 2026-12-25) left a
+    wall of synthetic tabletop seed 2 unfound (the floor, three walls, two pieces of the table top, a
+    seat and a spurious diagonal plane came first) and every cluttered seed stopped at 8; builtin, 3
+    seeds, best exported group at any level / same level / coarse groups: tabletop 0.726 / 0.651 /
+    8.0 -> 0.735 / 0.654 / 6.3 (the truth: 5), cluttered 0.704 / 0.651 / 12.3 -> 0.713 / 0.659 / 12.0
+    (8); DTU scan37 and the tumbler find fewer than 8 and do not change."""
     geometry_grounded_roots: bool = True
     """Support tree: a surface whose object (itself and what hangs below it) reaches a floor (an
     up-facing surface bounding the scene) stands on that floor and is a root, never the child of

@@ -54,7 +54,7 @@ supervision:
   geometry_plane_tol: 1.0
   geometry_plane_min_frac: 0.02
   geometry_inner_min_frac: 0.15
-  geometry_max_planes: 8
+  geometry_max_planes: 12
   geometry_grounded_roots: true
   geometry_child_within: 0.5
   containment: 0.8
