@@ -14,7 +14,13 @@ from h2g_points.export.levels import (
     together_cuts,
     together_scores,
 )
-from h2g_points.export.linkage import _weighted_average_linkage, condense, kmeans, linkage_tree
+from h2g_points.export.linkage import (
+    _weighted_average_linkage,
+    _weighted_ward_linkage,
+    condense,
+    kmeans,
+    linkage_tree,
+)
 from h2g_points.export.propagate import propagate_features, propagate_groups
 
 
@@ -34,6 +40,22 @@ def test_weighted_average_linkage_equals_unweighted_on_repeated_points():
     np.testing.assert_allclose(
         _weighted_average_linkage(pts, np.ones(9))[:, 2], linkage(pts, "average")[:, 2]
     )
+
+
+def test_weighted_ward_linkage_equals_scipy_on_repeated_points():
+    """Ward over points with integer weights = scipy's Ward over the multiset (each point repeated):
+    the same merge heights, zero-height merges of the repeats aside."""
+    from scipy.cluster.hierarchy import linkage
+
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(10, 3))
+    w = rng.integers(1, 4, 10)
+    rep = linkage(np.repeat(pts, w, axis=0), method="ward")
+    heights = np.sort(rep[:, 2][rep[:, 2] > 1e-12])
+    np.testing.assert_allclose(
+        np.sort(_weighted_ward_linkage(pts, w.astype(np.float64))[:, 2]), heights, rtol=1e-9
+    )
+    np.testing.assert_allclose(_weighted_ward_linkage(pts, np.ones(10))[:, 2], linkage(pts, "ward")[:, 2])
 
 
 def test_kmeans_is_deterministic_and_separates_blobs():

@@ -91,6 +91,12 @@ class ExportConfig:
     """How the tree of groups is grown: 'linkage' (average linkage over superpoints, condensed:
     :mod:`h2g_points.export.linkage`) or 'hdbscan' (the recursive HDBSCAN epsilon sweep of the
     paper's group-recall protocol: :mod:`h2g_points.export.hierarchy`)."""
+    linkage: Literal["average", "ward"] = "average"
+    """Tree 'linkage': how superpoints merge: 'average' (UPGMA: the mean distance of two clusters'
+    members) or 'ward' (the merge that adds least to the within-cluster sum of squares, which joins
+    small clusters before large ones). Measured on the oracle runs (docs/METHOD.md section 4): Ward's
+    part-level nodes are no better and its named levels worse (best group at any level 0.779 / 0.766
+    against 0.819 / 0.792, tabletop / cluttered)."""
     superpoints: int = 1500
     """Tree 'linkage': at most this many k-means superpoints are merged by the linkage."""
     min_persistence: float = 1.0

@@ -8,7 +8,8 @@
    groups the splats into at most ``superpoints`` tight clusters; below that every splat is its own.
 3. Average linkage (UPGMA: the distance of two clusters is the mean distance of their members; here
    the members are superpoint centres, each counted with its splat count) merges the superpoints into
-   a binary dendrogram whose merge heights grow towards the root.
+   a binary dendrogram whose merge heights grow towards the root (``export.linkage: ward``: Ward's
+   method, the merge that adds least to the within-cluster sum of squares).
 4. Condensing, as HDBSCAN condenses its single-linkage tree: walking down from the root, a merge
    whose two sides each hold at least ``min_cluster_size`` splats is a split of the node into two
    children made at that height (the node's ``eps``); a side smaller than that stays in the node
@@ -107,6 +108,44 @@ def _weighted_average_linkage(c: np.ndarray, w: np.ndarray) -> np.ndarray:
     return out
 
 
+def _weighted_ward_linkage(c: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """scipy-style linkage matrix [m-1, 4] of Ward's method over points ``c`` [m, d] with weights
+    ``w`` [m] (a point of weight k counts as k coincident points): each merge is the one that adds
+    least to the within-cluster sum of squares; the height is sqrt(2 * that increase), scipy's
+    convention, so that equal weights give scipy's ``linkage(c, 'ward')``."""
+    from scipy.spatial.distance import pdist, squareform
+
+    m = c.shape[0]
+    size = w.astype(np.float64).copy()
+    # the cost of merging two singletons: 2 * w_i w_j / (w_i + w_j) * |c_i - c_j|^2 (scipy's squared
+    # Ward distance), updated by the Lance-Williams formula for Ward with weights
+    d2 = squareform(pdist(c, "sqeuclidean"))
+    d2 *= 2.0 * np.outer(size, size) / (size[:, None] + size[None, :])
+    np.fill_diagonal(d2, np.inf)
+    ids = np.arange(m)
+    count = np.ones(m, np.int64)
+    out = np.empty((m - 1, 4))
+    for step in range(m - 1):
+        flat = int(np.argmin(d2))
+        i, j = divmod(flat, m)
+        if i > j:
+            i, j = j, i
+        h = d2[i, j]
+        out[step] = (ids[i], ids[j], np.sqrt(max(h, 0.0)), count[i] + count[j])
+        wi, wj = size[i], size[j]
+        t = size + wi + wj
+        row = ((size + wi) * d2[i] + (size + wj) * d2[j] - size * h) / t
+        d2[i, :] = row
+        d2[:, i] = row
+        d2[i, i] = np.inf
+        d2[j, :] = np.inf
+        d2[:, j] = np.inf
+        size[i] = wi + wj
+        count[i] += count[j]
+        ids[i] = m + step
+    return out
+
+
 def linkage_tree(
     tangent: np.ndarray,
     cfg: ExportConfig | None = None,
@@ -159,7 +198,10 @@ def linkage_tree(
     centres /= weight[:, None]
     if m < 2:
         return single(members.size)
-    Z = _weighted_average_linkage(centres, weight)
+    if cfg.linkage == "ward":
+        Z = _weighted_ward_linkage(centres, weight)
+    else:
+        Z = _weighted_average_linkage(centres, weight)
 
     return condense(Z, weight, centres, sp, members, n, cfg.min_cluster_size, cfg.min_persistence)
 

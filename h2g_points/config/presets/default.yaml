@@ -118,6 +118,7 @@ export:
   max_cluster_points: 20000
   pca_dim: 32
   tree: linkage
+  linkage: average
   superpoints: 1500
   min_persistence: 1.0
   features: lifted
