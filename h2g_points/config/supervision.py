@@ -170,8 +170,9 @@ class SupervisionConfig:
     """3D segmentation: a sparse splat (one that ``geometry_dense`` leaves out) off every surface,
     inside a bounding surface's footprint and within this many of its own spacings in front of it
     (or anywhere behind it), joins that surface (the scatter of splats before a textureless wall);
-    0: off. Builtin tabletop, 3 seeds (docs/METHOD.md section 2): coarse groups 18.7 -> 14.7, any
-    level 0.627 -> 0.638."""
+    0: off. Builtin tabletop, 3 seeds (docs/METHOD.md section 2), with the other room rules on, best
+    exported group at any level / same level / coarse groups: 0 0.695 / 0.623 / 14.7, 1 0.735 /
+    0.654 / 6.3, 2 0.730 / 0.633 / 5.3."""
     geometry_walls: Literal["apart", "joined"] = "joined"
     """3D segmentation: the bounding surfaces that do not face up or down (a room's walls) are one
     segment ('joined', each wall still a proposal of its own below it; only in a room with a floor)
