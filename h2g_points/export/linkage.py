@@ -70,32 +70,24 @@ def kmeans(x: np.ndarray, k: int, *, seed: int = 0, sample: int = 20000, iterati
     return labels.astype(np.int64)
 
 
-def _weighted_average_linkage(c: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """scipy-style linkage matrix [m-1, 4] of UPGMA over points ``c`` [m, d] with weights ``w`` [m]:
-    the distance of two clusters is the weight-averaged distance of their points."""
-    from scipy.cluster.hierarchy import linkage
-    from scipy.spatial.distance import pdist, squareform
-
-    m = c.shape[0]
-    if np.all(w == w[0]):
-        return linkage(c, method="average")
-    # weighted UPGMA on the full matrix (m is at most a few thousand superpoints)
-    dist = squareform(pdist(c))
-    size = w.astype(np.float64).copy()
-    active = np.ones(m, bool)
+def _merge(dist: np.ndarray, size: np.ndarray, row_of, height=None) -> np.ndarray:
+    """scipy-style linkage matrix [m-1, 4] by repeatedly merging the closest pair of clusters of the
+    full distance matrix ``dist`` [m, m] (overwritten), clusters weighted by ``size`` [m]: after each
+    merge of i and j at distance h, ``row_of(dist, size, i, j, h)`` is the merged cluster's distance
+    to every cluster (a Lance-Williams update); ``height(h)`` is the recorded merge height."""
+    m = dist.shape[0]
+    size = size.astype(np.float64).copy()
     ids = np.arange(m)
     count = np.ones(m, np.int64)
     np.fill_diagonal(dist, np.inf)
     out = np.empty((m - 1, 4))
     for step in range(m - 1):
-        flat = int(np.argmin(dist))
-        i, j = divmod(flat, m)
+        i, j = divmod(int(np.argmin(dist)), m)
         if i > j:
             i, j = j, i
         h = dist[i, j]
-        out[step] = (ids[i], ids[j], h, count[i] + count[j])
-        # Lance-Williams update for UPGMA with weights
-        row = (size[i] * dist[i] + size[j] * dist[j]) / (size[i] + size[j])
+        out[step] = (ids[i], ids[j], h if height is None else height(h), count[i] + count[j])
+        row = row_of(dist, size, i, j, h)
         dist[i, :] = row
         dist[:, i] = row
         dist[i, i] = np.inf
@@ -103,9 +95,24 @@ def _weighted_average_linkage(c: np.ndarray, w: np.ndarray) -> np.ndarray:
         dist[:, j] = np.inf
         size[i] += size[j]
         count[i] += count[j]
-        active[j] = False
         ids[i] = m + step
     return out
+
+
+def _weighted_average_linkage(c: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """scipy-style linkage matrix [m-1, 4] of UPGMA over points ``c`` [m, d] with weights ``w`` [m]:
+    the distance of two clusters is the weight-averaged distance of their points."""
+    from scipy.cluster.hierarchy import linkage
+    from scipy.spatial.distance import pdist, squareform
+
+    if np.all(w == w[0]):
+        return linkage(c, method="average")
+
+    def row_of(d, size, i, j, h):  # UPGMA with weights
+        return (size[i] * d[i] + size[j] * d[j]) / (size[i] + size[j])
+
+    # weighted UPGMA on the full matrix (m is at most a few thousand superpoints)
+    return _merge(squareform(pdist(c)), w, row_of)
 
 
 def _weighted_ward_linkage(c: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -115,35 +122,15 @@ def _weighted_ward_linkage(c: np.ndarray, w: np.ndarray) -> np.ndarray:
     convention, so that equal weights give scipy's ``linkage(c, 'ward')``."""
     from scipy.spatial.distance import pdist, squareform
 
-    m = c.shape[0]
-    size = w.astype(np.float64).copy()
-    # the cost of merging two singletons: 2 * w_i w_j / (w_i + w_j) * |c_i - c_j|^2 (scipy's squared
-    # Ward distance), updated by the Lance-Williams formula for Ward with weights
-    d2 = squareform(pdist(c, "sqeuclidean"))
-    d2 *= 2.0 * np.outer(size, size) / (size[:, None] + size[None, :])
-    np.fill_diagonal(d2, np.inf)
-    ids = np.arange(m)
-    count = np.ones(m, np.int64)
-    out = np.empty((m - 1, 4))
-    for step in range(m - 1):
-        flat = int(np.argmin(d2))
-        i, j = divmod(flat, m)
-        if i > j:
-            i, j = j, i
-        h = d2[i, j]
-        out[step] = (ids[i], ids[j], np.sqrt(max(h, 0.0)), count[i] + count[j])
-        wi, wj = size[i], size[j]
-        t = size + wi + wj
-        row = ((size + wi) * d2[i] + (size + wj) * d2[j] - size * h) / t
-        d2[i, :] = row
-        d2[:, i] = row
-        d2[i, i] = np.inf
-        d2[j, :] = np.inf
-        d2[:, j] = np.inf
-        size[i] = wi + wj
-        count[i] += count[j]
-        ids[i] = m + step
-    return out
+    size = w.astype(np.float64)
+    # the squared Ward distance of two singletons, 2 w_i w_j / (w_i + w_j) |c_i - c_j|^2, then the
+    # Lance-Williams update for Ward with weights
+    d2 = squareform(pdist(c, "sqeuclidean")) * (2.0 * np.outer(size, size) / (size[:, None] + size[None, :]))
+
+    def row_of(d, s, i, j, h):
+        return ((s + s[i]) * d[i] + (s + s[j]) * d[j] - s * h) / (s + s[i] + s[j])
+
+    return _merge(d2, size, row_of, height=lambda h: np.sqrt(max(h, 0.0)))
 
 
 def linkage_tree(
