@@ -16,11 +16,18 @@ the view's proposals (:func:`segment_masks`). scipy only (KD-trees, sparse graph
    connected piece of the winner's inliers with at least ``geometry_plane_min_frac`` of the cloud
    is a surface of its own; the search repeats on the rest (``geometry_max_planes``). A surface
    *bounds the scene* (a floor, a wall) when the cameras are on one side of it and nearly all splats
-   too (BOUNDING_FRAC), not counting those hidden behind its piece: partition ``room``.
-3. **Support surfaces inside.** Up is minus the cameras' mean image-down axis. Up-facing planes that
+   too (BOUNDING_FRAC), not counting those hidden behind its piece: partition ``room``. Up is the
+   first of the cameras' image up, left, right and down that a bounding surface faces as a floor
+   (``geometry_up: floor``; photos stored a quarter turn off), else minus the cameras' mean
+   image-down axis. A room's walls (bounding surfaces that face neither up nor down, when there is
+   a floor) are one segment of ``room`` (``geometry_walls: joined``; each wall a segment of
+   ``room_planes``), and a sparse splat inside a bounding surface's footprint, within
+   ``geometry_room_shell`` of its own spacings in front of it or anywhere behind it, joins it.
+3. **Support surfaces inside.** Up-facing planes that
    do not bound the scene, and those found inside each cluster of what is off the room (at least
    ``geometry_inner_min_frac`` of the cluster: a table top, a chair's seat, the top of a brick),
-   are the inner support surfaces: partition ``support``. They are proposals of their own, never
+   are the inner support surfaces: partition ``support``; two in one plane, ``geometry_merge_pieces``
+   of the smaller inside the larger's footprint, are one. They are proposals of their own, never
    the parent of what stands on them (a surface's mask does not hold the objects standing on it).
 4. **Clusters.** Splats off every surface and densely sampled (own spacing at most
    ``geometry_dense`` times ``s``: a textureless surface is a sparse scatter of splats in depth that
@@ -28,8 +35,10 @@ the view's proposals (:func:`segment_masks`). scipy only (KD-trees, sparse graph
    smaller of their two spacings (single linkage; a link is judged by the denser side, and the
    components of a smaller factor nest inside those of a larger one).
 5. **Support tree** (:func:`support_tree`). A cluster *hangs below* a surface when it touches it, lies
-   below it and inside its footprint (a table's legs): the surface and what hangs below it are an
-   object (partition ``supported``; what hangs alone: ``hanging``). A cluster *stands on* a surface
+   below it and inside its footprint (a table's legs), or, with ``geometry_through``, reaches both
+   above and below it there (a chair's back running on into its rear legs): the surface and what
+   hangs below it are an object (partition ``supported``; what hangs alone: ``hanging``). A cluster
+   *stands on* a surface
    when it touches it from above inside the footprint, or links to a cluster standing on it and lies
    above it and inside its footprint; a surface whose object stands on another surface is that
    one's child, unless its object reaches the floor (``geometry_grounded_roots``: a table over a
