@@ -199,17 +199,10 @@ def choose_up(views, bounding: list[dict], cameras: np.ndarray) -> tuple[np.ndar
     """World 'up' and where it came from: the first of :func:`image_ups` that a surface bounding the
     scene faces, with the cameras on its facing side (a floor); without such a floor, the cameras'
     image up (or None)."""
-    ups = image_ups(views)
-    for name, u in ups:
-        for p in bounding:
-            n = (
-                p["normal"]
-                if float(np.mean(cameras @ p["normal"] + p["offset"] > 0)) >= 0.5
-                else -p["normal"]
-            )
-            if float(n @ u) > UP_COS:
-                return u, name
-    return (ups[0][1], "image up") if ups and ups[0][0] == "image up" else (None, "none")
+    for name, u in image_ups(views):
+        if any(_camera_side(p, cameras) * float(p["normal"] @ u) > UP_COS for p in bounding):
+            return u, name
+    return up_direction(views), "image up"
 
 
 def radius_components(xyz: np.ndarray, radius: float) -> np.ndarray:
@@ -422,6 +415,24 @@ def plane_basis(normal: np.ndarray) -> np.ndarray:
     return np.stack([e1, np.cross(normal, e1)], axis=1)
 
 
+def _plane_footprint(xyz: np.ndarray, members: np.ndarray, normal: np.ndarray, local: np.ndarray):
+    """A surface's footprint as a test ``inside(points [n, 3]) -> bool [n]``: the convex hull of its
+    splats ``xyz[members]`` in its plane (axes from ``normal``), grown by FOOTPRINT_MARGIN times their
+    median spacing, the points projected onto the plane."""
+    c0 = xyz[members].mean(axis=0)
+    basis = plane_basis(normal)
+    inside = _footprint((xyz[members] - c0) @ basis, FOOTPRINT_MARGIN * float(np.median(local[members])))
+    return lambda q: inside((q - c0) @ basis)
+
+
+def _camera_side(plane: dict, cameras: np.ndarray) -> float:
+    """+1 when most of the ``cameras`` [V, 3] lie on the side the plane's normal points to (or there
+    are none), else -1: times the normal, the normal facing the cameras."""
+    if cameras.shape[0] and float(np.mean(cameras @ plane["normal"] + plane["offset"] > 0)) < 0.5:
+        return -1.0
+    return 1.0
+
+
 def bounds_scene(
     plane: dict, xyz: np.ndarray, idx: np.ndarray, tol: np.ndarray, local: np.ndarray, cameras: np.ndarray
 ) -> bool:
@@ -442,12 +453,9 @@ def bounds_scene(
     else:  # no cameras: the far side is the emptier one
         far = sd > t if (sd > t).sum() < (sd < -t).sum() else sd < -t
     if far.any():
-        m = plane["members"]
-        c0 = xyz[m].mean(axis=0)
-        basis = plane_basis(plane["normal"])
-        inside = _footprint((xyz[m] - c0) @ basis, FOOTPRINT_MARGIN * float(np.median(local[m])))
+        inside = _plane_footprint(xyz, plane["members"], plane["normal"], local)
         hidden = np.zeros_like(far)
-        hidden[far] = inside((xyz[others[far]] - c0) @ basis)
+        hidden[far] = inside(xyz[others[far]])
         far &= ~hidden
     return float(far.mean()) <= BOUNDING_FRAC
 
@@ -550,10 +558,11 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
         # that scatter in front of (or behind) a bounding surface is the surface's own
         shell = idx[(room[idx] < 0) & (support[idx] < 0) & ~dense[idx]]
         _room_shell(xyz, shell, bounding, room, local, cameras, cfg.geometry_room_shell)
+    # the bounding surfaces that face up or down (a floor; a ceiling) and the others (walls)
+    floors = [k for k, p in enumerate(bounding) if up is not None and abs(float(p["normal"] @ up)) > UP_COS]
     plane_room = None
     if cfg.geometry_walls == "joined" and up is not None:
-        walls = [k for k, p in enumerate(bounding) if abs(float(p["normal"] @ up)) <= UP_COS]
-        floors = len(bounding) - len(walls)
+        walls = [k for k in range(len(bounding)) if k not in floors]
         if len(walls) > 1 and floors:  # a room's walls are one segment; each stays a proposal below it
             plane_room = room.copy()
             room = np.where(np.isin(room, walls[1:]), walls[0], room)
@@ -567,9 +576,8 @@ def segment_splats(splats, views, cfg, seed: int = 0) -> Segmentation3D:
     if inner:
         adj = cluster_adjacency(xyz[off], local[off], fine[off], factors[-1])
         floor = None
-        if cfg.geometry_grounded_roots and up is not None:
-            ups = [p["members"] for p in planes if p["bounding"] and abs(float(p["normal"] @ up)) > UP_COS]
-            floor = np.concatenate(ups) if ups else None
+        if cfg.geometry_grounded_roots and floors:
+            floor = np.concatenate([bounding[k]["members"] for k in floors])
         tree = support_tree(
             xyz,
             inner,
@@ -682,9 +690,6 @@ def _merge_pieces(xyz, inner: list[dict], local, overlap: float) -> list[dict]:
     order = sorted(range(n), key=lambda i: -inner[i]["members"].size)
     for a_pos, a in enumerate(order):
         pa = inner[a]
-        ma = pa["members"]
-        c0 = xyz[ma].mean(axis=0)
-        basis = plane_basis(pa["normal"])
         inside = None
         for b in order[a_pos + 1 :]:
             pb = inner[b]
@@ -694,8 +699,8 @@ def _merge_pieces(xyz, inner: list[dict], local, overlap: float) -> list[dict]:
             if np.median(np.abs(xyz[mb] @ pa["normal"] + pa["offset"]) / local[mb]) > 1.0:
                 continue
             if inside is None:
-                inside = _footprint((xyz[ma] - c0) @ basis, FOOTPRINT_MARGIN * float(np.median(local[ma])))
-            if float(np.mean(inside((xyz[mb] - c0) @ basis))) >= overlap:
+                inside = _plane_footprint(xyz, pa["members"], pa["normal"], local)
+            if float(np.mean(inside(xyz[mb]))) >= overlap:
                 parent[find(b)] = find(a)
     groups: dict[int, list[int]] = {}
     for i in range(n):
@@ -716,18 +721,12 @@ def _room_shell(xyz, cand, bounding, room, local, cameras, band: float) -> None:
     best = np.full(cand.size, np.inf)
     owner = np.full(cand.size, -1, np.int64)
     for k, p in enumerate(bounding):
-        sd = xyz[cand] @ p["normal"] + p["offset"]
-        if cameras.shape[0] and float(np.mean(cameras @ p["normal"] + p["offset"] > 0)) < 0.5:
-            sd = -sd  # positive: the cameras' side
+        sd = _camera_side(p, cameras) * (xyz[cand] @ p["normal"] + p["offset"])  # positive: the cameras' side
         near = sd <= band * local[cand]
         if not near.any():
             continue
-        m = p["members"]
-        c0 = xyz[m].mean(axis=0)
-        basis = plane_basis(p["normal"])
-        inside = _footprint((xyz[m] - c0) @ basis, FOOTPRINT_MARGIN * float(np.median(local[m])))
         ok = np.zeros(cand.size, bool)
-        ok[near] = inside((xyz[cand[near]] - c0) @ basis)
+        ok[near] = _plane_footprint(xyz, p["members"], p["normal"], local)(xyz[cand[near]])
         ok &= np.abs(sd) < best
         best[ok] = np.abs(sd[ok])
         owner[ok] = k
@@ -843,15 +842,12 @@ def support_tree(
     for p in inner:
         m = p["members"]
         normal = p["normal"] if float(p["normal"] @ up) > 0 else -p["normal"]
-        c0 = xyz[m].mean(axis=0)
-        basis = plane_basis(normal)
-        lm = float(np.median(local[m]))
-        inside = _footprint((xyz[m] - c0) @ basis, FOOTPRINT_MARGIN * lm)
-        frames.append((normal, c0, basis, inside, cKDTree(xyz[m]), lm))
+        inside = _plane_footprint(xyz, m, normal, local)
+        frames.append((normal, xyz[m].mean(axis=0), inside, cKDTree(xyz[m]), float(np.median(local[m]))))
     fine_of = [np.flatnonzero(fine == c) for c in range(n_c)]
 
     def relation(pts: np.ndarray, j: int, need_touch: bool = True) -> tuple[bool, bool]:
-        normal, c0, basis, inside, tree, lm = frames[j]
+        normal, c0, inside, tree, lm = frames[j]
         if need_touch:
             reach = factor * np.maximum(local[pts], lm)
             d, _ = tree.query(xyz[pts], k=1, distance_upper_bound=2.0 * float(reach.max()))
@@ -862,7 +858,7 @@ def support_tree(
         tol = local[pts]
         n_off = max(int((np.abs(h) > tol).sum()), 1)  # splats off the plane (not its edge)
         above, below = float((h > tol).sum()) / n_off, float((h < -tol).sum()) / n_off
-        within = float(np.mean(inside((xyz[pts] - c0) @ basis)))
+        within = float(np.mean(inside(xyz[pts])))
         hang = below >= STAND_FRAC or (through and min(above, below) >= THROUGH_FRAC)
         return (above >= STAND_FRAC and within >= 0.5), (hang and within >= HANG_FRAC)
 
@@ -883,8 +879,7 @@ def support_tree(
             if i != j:
                 plane_stands[i, j] = relation(p["members"], j)[0]
                 if child_within > 0:
-                    _, c0, basis, inside, _, _ = frames[j]
-                    plane_within[i, j] = float(np.mean(inside((xyz[p["members"]] - c0) @ basis)))
+                    plane_within[i, j] = float(np.mean(frames[j][2](xyz[p["members"]])))
     # the object of a surface: its splats and the fine clusters hanging below it (the first of several)
     objects = np.full(N, -1, np.int64)
     owner = np.array([int(np.flatnonzero(h)[0]) if h.any() else -1 for h in hangs], np.int64)
